@@ -1,0 +1,58 @@
+"""Multi-view geometry (paper §3.3): cameras, DLT calibration, refinement, triangulation."""
+
+from octojax.geometry.camera import (
+    Camera,
+    compose_projection,
+    decompose_projection,
+    depth,
+    distort,
+    intrinsic_matrix,
+    normalize_projection,
+    project,
+    rotation_matrix,
+    rotation_vector,
+    undistort_normalized,
+)
+from octojax.geometry.dlt import (
+    calibrate_dlt,
+    dlt_coefficients,
+    projection_from_dlt_coefficients,
+    similarity_normalization,
+)
+from octojax.geometry.epipolar import (
+    camera_centre_homogeneous,
+    epipolar_lines,
+    fundamental_from_projections,
+    homogeneous,
+    optimal_two_view_correction,
+    sampson_distance,
+)
+from octojax.geometry.rig import Rig
+from octojax.geometry.triangulate import reprojection_error, triangulate
+
+__all__ = [
+    "Camera",
+    "Rig",
+    "calibrate_dlt",
+    "camera_centre_homogeneous",
+    "compose_projection",
+    "decompose_projection",
+    "depth",
+    "distort",
+    "dlt_coefficients",
+    "epipolar_lines",
+    "fundamental_from_projections",
+    "homogeneous",
+    "intrinsic_matrix",
+    "normalize_projection",
+    "optimal_two_view_correction",
+    "project",
+    "projection_from_dlt_coefficients",
+    "reprojection_error",
+    "rotation_matrix",
+    "rotation_vector",
+    "sampson_distance",
+    "similarity_normalization",
+    "triangulate",
+    "undistort_normalized",
+]

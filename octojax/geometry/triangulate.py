@@ -1,0 +1,209 @@
+"""N-view linear (DLT) triangulation (paper §3.3; Hartley & Zisserman 2004, §12.2).
+
+Each valid view contributes two rows ``x p3ᵀ − p1ᵀ`` and ``y p3ᵀ − p2ᵀ`` to A; the point is
+the unit vector minimising ``|A X|``, i.e. the eigenvector of the 4×4 matrix ``AᵀA`` with the
+smallest eigenvalue. We get it without an eigensolver: the adjugate ``adj(AᵀA)`` is dominated
+by that eigenvector (its other terms are smaller by λ_min/λ_2), and two further multiplications
+by the adjugate — inverse iteration without a division — converge it to working precision.
+Everything is a few dozen fused multiply-adds per point, so it vectorises over millions of
+points and differentiates cleanly.
+
+Conditioning *(ours)*: with ``normalize=True`` (default) the system is built in conditioned
+coordinates — each camera's pixels mapped by its principal point and focal length, the world
+shifted to the cameras' centroid and scaled by their spread — as Hartley's normalised DLT does.
+This keeps float32 accurate to ~1e-6 relative. With ``normalize=False`` the rows are built
+from the given P and pixels as they are, which is exactly the system ``cv2.triangulatePoints``
+solves. Both give the same point for noise-free data; with noise they differ slightly because
+the algebraic error differs.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from octojax.errors import InputError
+from octojax.geometry._checks import check_trailing_shape
+from octojax.geometry.camera import _dehomogenize, normalize_projection
+from octojax.geometry.epipolar import camera_centre_homogeneous
+
+_TINY = 1e-30
+
+
+def _adjugate_sym4(M):
+    """Adjugate of symmetric 4×4 matrices (..., 4, 4) by 2×2 sub-determinants."""
+    m = [[M[..., i, j] for j in range(4)] for i in range(4)]
+    s0 = m[0][0] * m[1][1] - m[1][0] * m[0][1]
+    s1 = m[0][0] * m[1][2] - m[1][0] * m[0][2]
+    s2 = m[0][0] * m[1][3] - m[1][0] * m[0][3]
+    s3 = m[0][1] * m[1][2] - m[1][1] * m[0][2]
+    s4 = m[0][1] * m[1][3] - m[1][1] * m[0][3]
+    s5 = m[0][2] * m[1][3] - m[1][2] * m[0][3]
+    c5 = m[2][2] * m[3][3] - m[3][2] * m[2][3]
+    c4 = m[2][1] * m[3][3] - m[3][1] * m[2][3]
+    c3 = m[2][1] * m[3][2] - m[3][1] * m[2][2]
+    c2 = m[2][0] * m[3][3] - m[3][0] * m[2][3]
+    c1 = m[2][0] * m[3][2] - m[3][0] * m[2][2]
+    c0 = m[2][0] * m[3][1] - m[3][0] * m[2][1]
+    a = [
+        [m[1][1] * c5 - m[1][2] * c4 + m[1][3] * c3,
+         -m[0][1] * c5 + m[0][2] * c4 - m[0][3] * c3,
+         m[3][1] * s5 - m[3][2] * s4 + m[3][3] * s3,
+         -m[2][1] * s5 + m[2][2] * s4 - m[2][3] * s3],
+        [-m[1][0] * c5 + m[1][2] * c2 - m[1][3] * c1,
+         m[0][0] * c5 - m[0][2] * c2 + m[0][3] * c1,
+         -m[3][0] * s5 + m[3][2] * s2 - m[3][3] * s1,
+         m[2][0] * s5 - m[2][2] * s2 + m[2][3] * s1],
+        [m[1][0] * c4 - m[1][1] * c2 + m[1][3] * c0,
+         -m[0][0] * c4 + m[0][1] * c2 - m[0][3] * c0,
+         m[3][0] * s4 - m[3][1] * s2 + m[3][3] * s0,
+         -m[2][0] * s4 + m[2][1] * s2 - m[2][3] * s0],
+        [-m[1][0] * c3 + m[1][1] * c1 - m[1][2] * c0,
+         m[0][0] * c3 - m[0][1] * c1 + m[0][2] * c0,
+         -m[3][0] * s3 + m[3][1] * s1 - m[3][2] * s0,
+         m[2][0] * s3 - m[2][1] * s1 + m[2][2] * s0],
+    ]
+    return jnp.stack([jnp.stack(row, axis=-1) for row in a], axis=-2)
+
+
+def _unit(v):
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    return v / jnp.sqrt(jnp.where(n2 < _TINY, 1.0, n2))
+
+
+def _smallest_eigenvector_psd4(M, num_iter: int = 2):
+    """Unit eigenvector of the smallest eigenvalue of symmetric PSD (..., 4, 4) matrices."""
+    adj = _adjugate_sym4(M)
+    diag = jnp.diagonal(adj, axis1=-2, axis2=-1)
+    j = jnp.argmax(diag, axis=-1)
+    v = _unit(jnp.take_along_axis(adj, j[..., None, None], axis=-1)[..., 0])
+    for _ in range(num_iter):
+        v = _unit(jnp.einsum("...ij,...j->...i", adj, v))
+    return v
+
+
+def _conditioners(P):
+    """Per-camera image transforms T (V, 3, 3) and one world transform S (4, 4).
+
+    T maps pixels to (x − cx, y − cy) / fy; S maps conditioned world coordinates to world ones.
+    """
+    P = normalize_projection(P)
+    M = P[..., :3]
+    r3 = M[..., 2, :]
+    cx = jnp.sum(M[..., 0, :] * r3, axis=-1)
+    cy = jnp.sum(M[..., 1, :] * r3, axis=-1)
+    fy2 = jnp.sum(M[..., 1, :] ** 2, axis=-1) - cy * cy
+    fy = jnp.sqrt(jnp.where(fy2 > _TINY, fy2, 1.0))
+    zero, one = jnp.zeros_like(fy), jnp.ones_like(fy)
+    T = jnp.stack(
+        [jnp.stack([1 / fy, zero, -cx / fy], -1),
+         jnp.stack([zero, 1 / fy, -cy / fy], -1),
+         jnp.stack([zero, zero, one], -1)], -2)
+    C = camera_centre_homogeneous(P)
+    C = C[..., :3] / jnp.where(jnp.abs(C[..., 3:]) < _TINY, _TINY, C[..., 3:])
+    centroid = jnp.mean(C, axis=0)
+    spread = jnp.mean(jnp.linalg.norm(C - centroid, axis=-1))
+    spread = jnp.where(spread > _TINY, spread, 1.0)
+    S = jnp.eye(4, dtype=P.dtype) * spread
+    S = S.at[:3, 3].set(centroid).at[3, 3].set(1.0)
+    return P, T, S
+
+
+def _check_triangulation_inputs(P, points_image, valid):
+    check_trailing_shape("P", P, (3, 4), min_ndim=3)
+    if np.ndim(P) != 3:
+        raise InputError(f"`P` must have shape (V, 3, 4); got {np.shape(P)}.")
+    V = np.shape(P)[0]
+    check_trailing_shape("points_image", points_image, (V, 2))
+    if valid is not None and tuple(np.shape(valid)) != tuple(np.shape(points_image)[:-1]):
+        raise InputError(
+            f"`valid` must have shape {tuple(np.shape(points_image)[:-1])} (points_image without"
+            f" its last axis); got {tuple(np.shape(valid))}."
+        )
+
+
+def triangulate(
+    P: Float[Array, "V 3 4"],
+    points_image: Float[Array, "... V 2"],
+    valid: Bool[Array, "... V"] | None = None,
+    *,
+    normalize: bool = True,
+) -> Float[Array, "... 3"]:
+    """Linear N-view triangulation of image points, batched over any leading axes.
+
+    Parameters
+    ----------
+    P : (V, 3, 4) array
+        Projection matrices of the V cameras.
+    points_image : (..., V, 2) array
+        Pixel coordinates of each point in each view (undistorted: see
+        :meth:`Camera.undistort_points`).
+    valid : (..., V) bool array, optional
+        False marks a view where the point is missing; it contributes nothing (its
+        coordinates may be NaN). Default: all views valid.
+    normalize : bool
+        Build the system in conditioned coordinates (default; see the module docstring).
+        False: the plain algebraic DLT on the given P, as ``cv2.triangulatePoints``.
+
+    Returns
+    -------
+    points_world : (..., 3) array
+        NaN where fewer than two views are valid. Gradients with respect to P and the image
+        points are finite everywhere (NaN-free where the result is finite).
+    """
+    _check_triangulation_inputs(P, points_image, valid)
+    return _triangulate(jnp.asarray(P), jnp.asarray(points_image),
+                        None if valid is None else jnp.asarray(valid), normalize)
+
+
+@functools.partial(jax.jit, static_argnames="normalize")
+def _triangulate(P, x, valid, normalize):
+    if valid is None:
+        valid = jnp.ones(x.shape[:-1], dtype=bool)
+    x = jnp.where(valid[..., None], x, 0.0)
+    if normalize:
+        P, T, S = _conditioners(P)
+        xh = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
+        x = jnp.einsum("vij,...vj->...vi", T, xh)[..., :2]
+        P = T @ P @ S
+        P = P / jnp.sqrt(jnp.sum(P * P, axis=(-2, -1), keepdims=True))
+    w = valid.astype(x.dtype)
+    a = x[..., 0:1] * P[:, 2, :] - P[:, 0, :]  # (..., V, 4)
+    b = x[..., 1:2] * P[:, 2, :] - P[:, 1, :]
+    M = jnp.einsum("...v,...vi,...vj->...ij", w, a, a) + jnp.einsum(
+        "...v,...vi,...vj->...ij", w, b, b
+    )
+    Xh = _smallest_eigenvector_psd4(M)
+    if normalize:
+        Xh = jnp.einsum("ij,...j->...i", S, Xh)
+    h = Xh[..., 3:]
+    h = jnp.where(jnp.abs(h) < _TINY, _TINY, h)
+    X = Xh[..., :3] / h
+    enough = jnp.sum(valid, axis=-1) >= 2
+    return jnp.where(enough[..., None], X, jnp.nan)
+
+
+def reprojection_error(
+    P: Float[Array, "V 3 4"],
+    points_world: Float[Array, "... 3"],
+    points_image: Float[Array, "... V 2"],
+    valid: Bool[Array, "... V"] | None = None,
+) -> Float[Array, "... V"]:
+    """Pixel distance between each view's point and the projection of ``points_world``.
+
+    NaN for views where ``valid`` is False or the 3D point is NaN.
+    """
+    _check_triangulation_inputs(P, points_image, valid)
+    check_trailing_shape("points_world", points_world, (3,))
+    P = jnp.asarray(P)
+    h = jnp.einsum("vij,...j->...vi", P[:, :, :3], jnp.asarray(points_world)) + P[:, :, 3]
+    d = _dehomogenize(h) - jnp.asarray(points_image)
+    d2 = jnp.sum(d * d, axis=-1)
+    err = jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)) * (d2 > 0)
+    if valid is not None:
+        err = jnp.where(jnp.asarray(valid), err, jnp.nan)
+    return err
