@@ -16,6 +16,8 @@ All functions are pure JAX, NaN-safe under autodiff, and broadcast over leading 
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -27,6 +29,7 @@ _TINY = 1e-12
 
 
 # --------------------------------------------------------------------------- rotations
+@jax.jit
 def rotation_matrix(rotation_vector: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     """Rodrigues' formula: rotation vector (axis × angle, radians) → rotation matrix.
 
@@ -49,10 +52,11 @@ def rotation_matrix(rotation_vector: Float[Array, "... 3"]) -> Float[Array, "...
         ],
         axis=-2,
     )
-    eye = jnp.eye(3, dtype=hat.dtype)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=hat.dtype), hat.shape)
     return eye + a[..., None, None] * hat + b[..., None, None] * (hat @ hat)
 
 
+@jax.jit
 def rotation_vector(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     """Rotation matrix → rotation vector (inverse of :func:`rotation_matrix`).
 
@@ -88,6 +92,7 @@ def rotation_vector(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
 
 
 # ------------------------------------------------------------------------- intrinsics
+@jax.jit
 def intrinsic_matrix(focal, principal, skew) -> Float[Array, "... 3 3"]:
     """K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] from focal (..., 2), principal (..., 2), skew (...)."""
     focal, principal, skew = jnp.asarray(focal), jnp.asarray(principal), jnp.asarray(skew)
@@ -103,6 +108,7 @@ def intrinsic_matrix(focal, principal, skew) -> Float[Array, "... 3 3"]:
     )
 
 
+@jax.jit
 def distort(points_normalized: Float[Array, "... 2"], distortion: Float[Array, "5"]):
     """Apply OpenCV's radial–tangential model to ideal normalized points ``(x/z, y/z)``.
 
@@ -119,6 +125,7 @@ def distort(points_normalized: Float[Array, "... 2"], distortion: Float[Array, "
     return jnp.stack([xd, yd], axis=-1)
 
 
+@functools.partial(jax.jit, static_argnames="num_iter")
 def undistort_normalized(points_distorted: Float[Array, "... 2"], distortion, num_iter: int = 10):
     """Invert :func:`distort` by Newton's method (``num_iter`` fixed steps; differentiable).
 
@@ -147,12 +154,14 @@ def undistort_normalized(points_distorted: Float[Array, "... 2"], distortion, nu
 
 
 # ------------------------------------------------------------------ projection matrices
+@jax.jit
 def compose_projection(K, R, t) -> Float[Array, "... 3 4"]:
     """P = K [R | t]; K, R (..., 3, 3), t (..., 3)."""
     K, R, t = jnp.asarray(K), jnp.asarray(R), jnp.asarray(t)
     return K @ jnp.concatenate([R, t[..., :, None]], axis=-1)
 
 
+@jax.jit
 def normalize_projection(P: Float[Array, "... 3 4"]) -> Float[Array, "... 3 4"]:
     """Fix the free scale of P: ``det(P[:, :3]) > 0`` and ``|P[2, :3]| = 1``.
 
@@ -166,6 +175,7 @@ def normalize_projection(P: Float[Array, "... 3 4"]) -> Float[Array, "... 3 4"]:
     return P * (sign / n)[..., None, None]
 
 
+@jax.jit
 def decompose_projection(P: Float[Array, "3 4"]):
     """Split P into ``(K, R, t)`` with ``P ∝ K [R | t]``.
 
@@ -194,8 +204,7 @@ def project(P: Float[Array, "3 4"], points_world: Float[Array, "... 3"]) -> Floa
     """
     check_trailing_shape("P", P, (3, 4))
     check_trailing_shape("points_world", points_world, (3,))
-    X = jnp.asarray(points_world)
-    h = X @ jnp.swapaxes(P[..., :3], -1, -2) + P[..., :, 3]
+    h = _homogeneous(jnp.asarray(points_world)) @ jnp.swapaxes(jnp.asarray(P), -1, -2)
     return _dehomogenize(h)
 
 
@@ -205,10 +214,29 @@ def depth(P: Float[Array, "3 4"], points_world: Float[Array, "... 3"]) -> Float[
     return jnp.asarray(points_world) @ Pn[..., 2, :3] + Pn[..., 2, 3]
 
 
+def _homogeneous(x):
+    return jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
+
+
 def _dehomogenize(h):
     w = h[..., 2:]
     w = jnp.where(jnp.abs(w) < _TINY, jnp.where(w < 0, -_TINY, _TINY), w)
     return h[..., :2] / w
+
+
+def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)):
+    """World→camera ``(R, t)`` of a camera at ``centre`` (3,) looking at ``target`` (3,).
+
+    The image x axis is horizontal (perpendicular to ``up``), image y points down.
+    """
+    centre, target, up = (jnp.asarray(a, dtype=float) for a in (centre, target, up))
+    z = target - centre
+    z = z / jnp.linalg.norm(z)
+    x = jnp.cross(z, up)
+    x = x / jnp.linalg.norm(x)
+    y = jnp.cross(z, x)
+    R = jnp.stack([x, y, z])
+    return R, -R @ centre
 
 
 # ----------------------------------------------------------------------------- Camera
@@ -289,7 +317,8 @@ class Camera(eqx.Module):
     # -- maps
     def to_camera(self, points_world: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
         """World → camera coordinates. Single (unbatched) camera; points (..., 3)."""
-        return jnp.asarray(points_world) @ self.R.T + self.translation
+        Rt = jnp.concatenate([self.R, self.translation[:, None]], axis=1)
+        return _homogeneous(jnp.asarray(points_world)) @ Rt.T
 
     def project(self, points_world: Float[Array, "... 3"]) -> Float[Array, "... 2"]:
         """World points (..., 3) → distorted pixel coordinates (..., 2). Single camera."""

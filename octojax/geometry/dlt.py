@@ -27,7 +27,7 @@ def similarity_normalization(points: Float[Array, "N D"]) -> Float[Array, "D+1 D
     points = jnp.asarray(points)
     d = points.shape[-1]
     centroid = jnp.mean(points, axis=0)
-    mean_dist = jnp.mean(jnp.linalg.norm(points - centroid, axis=-1))
+    mean_dist = jnp.mean(jnp.linalg.norm(points - centroid[None, :], axis=-1))
     s = jnp.sqrt(float(d)) / jnp.where(mean_dist > 0, mean_dist, 1.0)
     T = jnp.eye(d + 1, dtype=points.dtype) * s
     T = T.at[:d, d].set(-s * centroid).at[d, d].set(1.0)

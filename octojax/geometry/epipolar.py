@@ -6,6 +6,7 @@ view 2; the epipolar line of x1 in view 2 is ``l2 = F x1``.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -25,6 +26,7 @@ def _unit_frobenius(P):
     return P / jnp.where(n < _TINY, 1.0, n)
 
 
+@jax.jit
 def camera_centre_homogeneous(P: Float[Array, "... 3 4"]) -> Float[Array, "... 4"]:
     """The null vector C of P (``P C = 0``), by cofactors: the camera centre, homogeneous."""
     P = jnp.asarray(P)
@@ -88,6 +90,7 @@ def sampson_distance(
     return jnp.sqrt(jnp.where(sq > 0, sq, 1.0)) * (sq > 0)
 
 
+@jax.jit
 def optimal_two_view_correction(
     F: Float[Array, "3 3"], points1: Float[Array, "... 2"], points2: Float[Array, "... 2"]
 ):

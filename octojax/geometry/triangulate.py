@@ -9,9 +9,9 @@ Everything is a few dozen fused multiply-adds per point, so it vectorises over m
 points and differentiates cleanly.
 
 Conditioning *(ours)*: with ``normalize=True`` (default) the system is built in conditioned
-coordinates — each camera's pixels mapped by its principal point and focal length, the world
-shifted to the cameras' centroid and scaled by their spread — as Hartley's normalised DLT does.
-This keeps float32 accurate to ~1e-6 relative. With ``normalize=False`` the rows are built
+coordinates — pixels shifted by each camera's principal point and scaled by the rig's mean focal
+length, the world shifted to the cameras' centroid and scaled by their spread — as Hartley's
+normalised DLT does. This keeps float32 accurate to ~1e-6 relative. With ``normalize=False`` the rows are built
 from the given P and pixels as they are, which is exactly the system ``cv2.triangulatePoints``
 solves. Both give the same point for noise-free data; with noise they differ slightly because
 the algebraic error differs.
@@ -87,9 +87,12 @@ def _smallest_eigenvector_psd4(M, num_iter: int = 2):
 
 
 def _conditioners(P):
-    """Per-camera image transforms T (V, 3, 3) and one world transform S (4, 4).
+    """Image transforms T (V, 3, 3) and one world transform S (4, 4) that condition the system.
 
-    T maps pixels to (x − cx, y − cy) / fy; S maps conditioned world coordinates to world ones.
+    T maps pixels to (x − cx, y − cy) / f̄ with each camera's principal point and the rig's mean
+    focal length f̄: a shift and a scale shared by all views leave the minimiser unchanged and
+    only tame the numbers. S maps conditioned world coordinates (centred on the cameras, in
+    units of their spread) to world ones; it is the part that keeps float32 accurate.
     """
     P = normalize_projection(P)
     M = P[..., :3]
@@ -97,16 +100,16 @@ def _conditioners(P):
     cx = jnp.sum(M[..., 0, :] * r3, axis=-1)
     cy = jnp.sum(M[..., 1, :] * r3, axis=-1)
     fy2 = jnp.sum(M[..., 1, :] ** 2, axis=-1) - cy * cy
-    fy = jnp.sqrt(jnp.where(fy2 > _TINY, fy2, 1.0))
-    zero, one = jnp.zeros_like(fy), jnp.ones_like(fy)
+    f = jnp.sqrt(jnp.mean(jnp.where(fy2 > _TINY, fy2, 1.0)))
+    zero, one = jnp.zeros_like(cx), jnp.ones_like(cx)
     T = jnp.stack(
-        [jnp.stack([1 / fy, zero, -cx / fy], -1),
-         jnp.stack([zero, 1 / fy, -cy / fy], -1),
+        [jnp.stack([one / f, zero, -cx / f], -1),
+         jnp.stack([zero, one / f, -cy / f], -1),
          jnp.stack([zero, zero, one], -1)], -2)
     C = camera_centre_homogeneous(P)
     C = C[..., :3] / jnp.where(jnp.abs(C[..., 3:]) < _TINY, _TINY, C[..., 3:])
     centroid = jnp.mean(C, axis=0)
-    spread = jnp.mean(jnp.linalg.norm(C - centroid, axis=-1))
+    spread = jnp.mean(jnp.linalg.norm(C - centroid[None, :], axis=-1))
     spread = jnp.where(spread > _TINY, spread, 1.0)
     S = jnp.eye(4, dtype=P.dtype) * spread
     S = S.at[:3, 3].set(centroid).at[3, 3].set(1.0)
@@ -170,10 +173,10 @@ def _triangulate(P, x, valid, normalize):
         xh = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
         x = jnp.einsum("vij,...vj->...vi", T, xh)[..., :2]
         P = T @ P @ S
-        P = P / jnp.sqrt(jnp.sum(P * P, axis=(-2, -1), keepdims=True))
     w = valid.astype(x.dtype)
-    a = x[..., 0:1] * P[:, 2, :] - P[:, 0, :]  # (..., V, 4)
-    b = x[..., 1:2] * P[:, 2, :] - P[:, 1, :]
+    rows = P.reshape((1,) * (x.ndim - 2) + P.shape)  # (1…, V, 3, 4)
+    a = x[..., 0:1] * rows[..., 2, :] - rows[..., 0, :]  # (..., V, 4)
+    b = x[..., 1:2] * rows[..., 2, :] - rows[..., 1, :]
     M = jnp.einsum("...v,...vi,...vj->...ij", w, a, a) + jnp.einsum(
         "...v,...vi,...vj->...ij", w, b, b
     )
@@ -200,7 +203,9 @@ def reprojection_error(
     _check_triangulation_inputs(P, points_image, valid)
     check_trailing_shape("points_world", points_world, (3,))
     P = jnp.asarray(P)
-    h = jnp.einsum("vij,...j->...vi", P[:, :, :3], jnp.asarray(points_world)) + P[:, :, 3]
+    X = jnp.asarray(points_world)
+    X = jnp.concatenate([X, jnp.ones_like(X[..., :1])], axis=-1)
+    h = jnp.einsum("vij,...j->...vi", P, X)
     d = _dehomogenize(h) - jnp.asarray(points_image)
     d2 = jnp.sum(d * d, axis=-1)
     err = jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)) * (d2 > 0)

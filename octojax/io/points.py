@@ -1,0 +1,46 @@
+"""Point tables (CSV) for calibration objects: one row per point, optional header row."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from octojax.errors import InputError
+
+
+def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
+    """Read an (N, ncols) float table; comma or whitespace separated; a non-numeric first row
+    is a header and skipped; blank cells or ``nan`` mark missing points (kept as NaN)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found.")
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines()):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        cells = [c.strip() for c in (line.split(",") if "," in line else line.split())]
+        try:
+            vals = [float(c) if c else np.nan for c in cells]
+        except ValueError:
+            if not rows and i == 0:
+                continue  # header
+            raise InputError(f"{path}, line {i + 1}: not a number in {line!r}.") from None
+        if len(vals) != ncols:
+            raise InputError(
+                f"{path}, line {i + 1}: expected {ncols} columns, found {len(vals)}."
+            )
+        rows.append(vals)
+    if not rows:
+        raise InputError(f"{path}: no points found.")
+    return np.asarray(rows, dtype=np.float64)
+
+
+def write_points_csv(path: str | Path, points: np.ndarray, header: list[str]) -> Path:
+    """Write an (N, D) table with a header row."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, np.asarray(points), delimiter=",", header=",".join(header), comments="",
+               fmt="%.10g")
+    return path

@@ -1,0 +1,140 @@
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scenes import random_rig
+
+from octojax.errors import InputError
+from octojax.geometry import (
+    Camera,
+    Rig,
+    compose_projection,
+    decompose_projection,
+    depth,
+    normalize_projection,
+    project,
+    rotation_matrix,
+    rotation_vector,
+)
+
+vectors = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=60, deadline=None)
+@given(axis=vectors, angle=st.floats(0.0, np.pi))
+def test_rotation_vector_round_trip_and_opencv(axis, angle):
+    n = np.linalg.norm(axis)
+    r = axis / n * angle if n > 1e-3 else np.zeros(3)
+    R = np.asarray(rotation_matrix(r))
+    np.testing.assert_allclose(R, cv2.Rodrigues(r)[0], atol=1e-12)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    back = np.asarray(rotation_vector(R))
+    # Near π the vector's sign is ambiguous: compare the rotations.
+    np.testing.assert_allclose(np.asarray(rotation_matrix(back)), R, atol=1e-10)
+    if angle < np.pi - 1e-3:
+        np.testing.assert_allclose(back, r, atol=1e-9)
+
+
+def test_rotation_gradients_finite_at_identity():
+    g = jax.jacfwd(rotation_matrix)(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+    g = jax.grad(lambda R: jnp.sum(rotation_vector(R) ** 2) + rotation_vector(R)[0])(jnp.eye(3))
+    assert np.all(np.isfinite(g))
+    # d R / d r at 0 is the hat operator.
+    np.testing.assert_allclose(np.asarray(g).shape, (3, 3))
+    hat_x = np.asarray(jax.jacfwd(rotation_matrix)(jnp.zeros(3)))[..., 0]
+    np.testing.assert_allclose(hat_x, [[0, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+
+
+def test_projection_with_distortion_matches_opencv():
+    rng = np.random.default_rng(0)
+    rig = random_rig(rng, V=3, distortion=True)
+    X = rng.uniform(-100, 100, (50, 3))
+    for v in range(3):
+        cam = rig[v]
+        cam = Camera(cam.focal, cam.principal, cam.rotation, cam.translation, 0.0,
+                     cam.distortion)  # OpenCV has no skew
+        ours = np.asarray(cam.project(X))
+        ref = cv2.projectPoints(X, np.asarray(cam.rotation), np.asarray(cam.translation),
+                                np.asarray(cam.K), np.asarray(cam.distortion))[0][:, 0]
+        np.testing.assert_allclose(ours, ref, atol=1e-9)
+
+
+def test_undistort_inverts_distortion_and_matches_opencv():
+    rng = np.random.default_rng(1)
+    cam = random_rig(rng, V=1, distortion=True)[0]
+    cam = Camera(cam.focal, cam.principal, cam.rotation, cam.translation, 0.0, cam.distortion)
+    X = rng.uniform(-100, 100, (200, 3))
+    distorted = cam.project(X)
+    ideal = np.asarray(cam.undistort_points(distorted))
+    np.testing.assert_allclose(ideal, np.asarray(project(cam.P, X)), atol=1e-8)
+    K = np.asarray(cam.K)
+    ref = cv2.undistortPoints(np.asarray(distorted)[:, None], K, np.asarray(cam.distortion),
+                              P=K, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                             100, 1e-14))[:, 0]
+    np.testing.assert_allclose(ideal, ref, atol=1e-6)
+
+
+def test_decompose_compose_round_trip():
+    rng = np.random.default_rng(2)
+    rig = random_rig(rng, V=4)
+    for v in range(4):
+        cam = rig[v]
+        for scale in (1.0, -3.7, 1e-3):
+            K, R, t = decompose_projection(cam.P * scale)
+            np.testing.assert_allclose(K, cam.K, rtol=1e-10, atol=1e-9)
+            np.testing.assert_allclose(R, cam.R, atol=1e-12)
+            np.testing.assert_allclose(t, cam.translation, rtol=1e-10, atol=1e-9)
+            assert np.linalg.det(np.asarray(R)) == pytest.approx(1.0)
+            assert np.all(np.diag(np.asarray(K)) > 0)
+        back = Camera.from_projection(cam.P)
+        np.testing.assert_allclose(normalize_projection(back.P), normalize_projection(cam.P),
+                                   atol=1e-10)
+    # Batched over a leading axis, and jit agrees with eager.
+    K, R, t = jax.jit(decompose_projection)(rig.P)
+    np.testing.assert_allclose(compose_projection(K, R, t), normalize_projection(rig.P),
+                               atol=1e-9)
+
+
+def test_depth_and_centre():
+    rng = np.random.default_rng(3)
+    cam = random_rig(rng, V=1)[0]
+    X = rng.uniform(-50, 50, (10, 3))
+    z = np.asarray(cam.to_camera(X))[:, 2]
+    np.testing.assert_allclose(depth(cam.P * -2.0, X), z, rtol=1e-10)
+    assert np.all(z > 0)
+    np.testing.assert_allclose(cam.P @ np.append(np.asarray(cam.center), 1.0), 0, atol=1e-6)
+
+
+def test_rig_vmap_matches_loop():
+    rng = np.random.default_rng(4)
+    rig = random_rig(rng, V=3, distortion=True)
+    X = rng.uniform(-50, 50, (7, 3))
+    x = np.asarray(rig.project(X))
+    for v in range(3):
+        np.testing.assert_allclose(x[:, v], rig[v].project(X), atol=1e-10)
+    np.testing.assert_allclose(rig.undistort_points(x)[:, 1], rig[1].undistort_points(x[:, 1]),
+                               atol=1e-10)
+
+
+def test_float32_stays_float32():
+    rng = np.random.default_rng(5)
+    rig = random_rig(rng, V=2, dtype=np.float32)
+    X = jnp.asarray(rng.uniform(-50, 50, (5, 3)), jnp.float32)
+    assert rig.project(X).dtype == jnp.float32
+    assert rig.P.dtype == jnp.float32
+
+
+def test_bad_input_messages():
+    with pytest.raises(InputError, match="Camera.focal"):
+        Camera([1.0, 2.0, 3.0], [0, 0], [0, 0, 0], [0, 0, 1])
+    with pytest.raises(InputError, match="points_world"):
+        project(np.eye(3, 4), np.zeros((4, 2)))
+    with pytest.raises(InputError, match=r"P.*\(\.\.\., 3, 4\)"):
+        Camera.from_projection(np.eye(3))
+    with pytest.raises(InputError, match="names"):
+        Rig.from_cameras([Camera([1.0, 1.0], [0, 0], [0, 0, 0], [0, 0, 1])], names=["a", "b"])
