@@ -26,6 +26,7 @@ def _setup(verbose: bool) -> None:
     jax.config.update("jax_enable_x64", True)
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(levelname)s %(message)s")
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # "no TPU" chatter
 
 
 def _board(text: str) -> tuple[int, int]:
@@ -63,7 +64,7 @@ def cmd_demo(args) -> int:
     res = run_geometry_demo(args.out, seed=args.seed)
     print("\nCalibration from the marked calibration frame (DLT + Levenberg–Marquardt):")
     _print_table(
-        [(f"cam{v}", f"{res.calibration_rms_px[v]:.3f}", f"{res.focal_error_percent[v]:.3f}",
+        [(res.names[v], f"{res.calibration_rms_px[v]:.3f}", f"{res.focal_error_percent[v]:.3f}",
           f"{res.centre_error_mm[v]:.2f}") for v in range(len(res.calibration_rms_px))],
         ("camera", "RMS reprojection (px)", "focal error (%)", "centre error (mm)"),
     )

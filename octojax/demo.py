@@ -24,6 +24,8 @@ from octojax.geometry.refine import fit_camera
 class GeometryDemoResult:
     """Figures of one demo run (pixels and millimetres)."""
 
+    names: tuple  # camera names
+
     calibration_rms_px: np.ndarray  # (V,) reprojection RMS of the fitted cameras
     focal_error_percent: np.ndarray  # (V,) |f − f_true| / f_true
     centre_error_mm: np.ndarray  # (V,) optical-centre position error
@@ -106,6 +108,7 @@ def run_geometry_demo(out_dir: str | Path, seed: int = 0, noise_px: float = 0.3
                                   ["frame", "point", "x_mm", "y_mm", "z_mm"]))
     f_true, f_fit = np.asarray(rig.cameras.focal), np.asarray(fitted.cameras.focal)
     return GeometryDemoResult(
+        names=fitted.names,
         calibration_rms_px=np.array([float(f.rms) for f in fits]),
         focal_error_percent=100 * np.abs(f_fit - f_true).mean(axis=1) / f_true.mean(axis=1),
         centre_error_mm=np.linalg.norm(np.asarray(fitted.cameras.center)
