@@ -18,5 +18,5 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 def shared_data() -> Path:
     """../shared/data beside the checkout (read-only real data with known answers)."""
     if not SHARED_DATA.is_dir():
-        pytest.fail(f"real test data not found at {SHARED_DATA}; CI provides ../shared beside the clone")
+        pytest.fail(f"real test data not found at {SHARED_DATA}; put ../shared beside the clone")
     return SHARED_DATA

@@ -56,9 +56,9 @@ def test_user_errors_are_one_clear_message(tmp_path, capsys):
 
 
 def test_demo_accuracy():
-    from octojax.demo import run_geometry_demo
-
     import tempfile
+
+    from octojax.demo import run_geometry_demo
 
     with tempfile.TemporaryDirectory() as d:
         res = run_geometry_demo(d, seed=1)

@@ -14,6 +14,11 @@ from octojax.geometry.camera import (
     rotation_vector,
     undistort_normalized,
 )
+from octojax.geometry.checkerboard import (
+    CheckerboardCalibration,
+    calibrate_checkerboard,
+    find_checkerboard_corners,
+)
 from octojax.geometry.dlt import (
     calibrate_dlt,
     dlt_coefficients,
@@ -28,11 +33,24 @@ from octojax.geometry.epipolar import (
     optimal_two_view_correction,
     sampson_distance,
 )
+from octojax.geometry.refine import (
+    BundleAdjustment,
+    CameraFit,
+    fit_camera,
+    refine_calibration,
+)
 from octojax.geometry.rig import Rig
 from octojax.geometry.triangulate import reprojection_error, triangulate
 
 __all__ = [
+    "BundleAdjustment",
     "Camera",
+    "CameraFit",
+    "CheckerboardCalibration",
+    "calibrate_checkerboard",
+    "find_checkerboard_corners",
+    "fit_camera",
+    "refine_calibration",
     "Rig",
     "calibrate_dlt",
     "camera_centre_homogeneous",

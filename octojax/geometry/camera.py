@@ -66,8 +66,11 @@ def rotation_vector(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     R = jnp.asarray(R)
     r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = r00 + r11 + r22
-    d21, d02, d10 = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]
-    s21, s02, s10 = R[..., 2, 1] + R[..., 1, 2], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 0] + R[..., 0, 1]
+    a21, a12 = R[..., 2, 1], R[..., 1, 2]
+    a02, a20 = R[..., 0, 2], R[..., 2, 0]
+    a10, a01 = R[..., 1, 0], R[..., 0, 1]
+    d21, d02, d10 = a21 - a12, a02 - a20, a10 - a01
+    s21, s02, s10 = a21 + a12, a02 + a20, a10 + a01
 
     def root(v):  # 2 * sqrt(v), guarded so that unused branches stay finite
         return 2.0 * jnp.sqrt(jnp.maximum(v, 1e-12))
@@ -94,7 +97,10 @@ def rotation_vector(R: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
 # ------------------------------------------------------------------------- intrinsics
 @jax.jit
 def intrinsic_matrix(focal, principal, skew) -> Float[Array, "... 3 3"]:
-    """K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] from focal (..., 2), principal (..., 2), skew (...)."""
+    """K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]].
+
+    focal (..., 2), principal (..., 2), skew (...) in pixels → K (..., 3, 3).
+    """
     focal, principal, skew = jnp.asarray(focal), jnp.asarray(principal), jnp.asarray(skew)
     zero = jnp.zeros_like(focal[..., 0])
     one = jnp.ones_like(zero)
@@ -109,7 +115,7 @@ def intrinsic_matrix(focal, principal, skew) -> Float[Array, "... 3 3"]:
 
 
 @jax.jit
-def distort(points_normalized: Float[Array, "... 2"], distortion: Float[Array, "5"]):
+def distort(points_normalized: Float[Array, "... 2"], distortion: Float[Array, 5]):
     """Apply OpenCV's radial–tangential model to ideal normalized points ``(x/z, y/z)``.
 
     ``distortion`` = (k1, k2, p1, p2, k3) of one camera. Returns distorted normalized points
@@ -208,7 +214,7 @@ def project(P: Float[Array, "3 4"], points_world: Float[Array, "... 3"]) -> Floa
     return _dehomogenize(h)
 
 
-def depth(P: Float[Array, "3 4"], points_world: Float[Array, "... 3"]) -> Float[Array, "..."]:
+def depth(P: Float[Array, "3 4"], points_world: Float[Array, "... 3"]) -> Float[Array, ...]:
     """Signed depth of world points along the optical axis (world units; > 0 in front)."""
     Pn = normalize_projection(P)
     return jnp.asarray(points_world) @ Pn[..., 2, :3] + Pn[..., 2, 3]
@@ -255,7 +261,7 @@ class Camera(eqx.Module):
 
     focal: Float[Array, "... 2"]
     principal: Float[Array, "... 2"]
-    skew: Float[Array, "..."]
+    skew: Float[Array, ...]
     rotation: Float[Array, "... 3"]
     translation: Float[Array, "... 3"]
     distortion: Float[Array, "... 5"]

@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
-
 import jax.numpy as jnp
 import numpy as np
 

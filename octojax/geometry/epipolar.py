@@ -73,7 +73,7 @@ def epipolar_lines(F: Float[Array, "3 3"], points1: Float[Array, "... 2"]) -> Fl
 
 def sampson_distance(
     F: Float[Array, "3 3"], points1: Float[Array, "... 2"], points2: Float[Array, "... 2"]
-) -> Float[Array, "..."]:
+) -> Float[Array, ...]:
     """First-order geometric distance (pixels) of correspondences to the epipolar constraint.
 
     The square root of the Sampson error ``(x2ᵀFx1)² / (|(Fx1)₁,₂|² + |(Fᵀx2)₁,₂|²)``.

@@ -11,10 +11,11 @@ points and differentiates cleanly.
 Conditioning *(ours)*: with ``normalize=True`` (default) the system is built in conditioned
 coordinates — pixels shifted by each camera's principal point and scaled by the rig's mean focal
 length, the world shifted to the cameras' centroid and scaled by their spread — as Hartley's
-normalised DLT does. This keeps float32 accurate to ~1e-6 relative. With ``normalize=False`` the rows are built
-from the given P and pixels as they are, which is exactly the system ``cv2.triangulatePoints``
-solves. Both give the same point for noise-free data; with noise they differ slightly because
-the algebraic error differs.
+normalised DLT does. This keeps float32 accurate to ~1e-6 relative. With ``normalize=False``
+the rows are built from the given P and pixels as they are, which is exactly the system
+``cv2.triangulatePoints`` solves (use it in float64 only: unconditioned, float32 loses the point).
+Both give the same point for noise-free data; with noise they differ slightly because the
+algebraic error differs.
 """
 
 from __future__ import annotations

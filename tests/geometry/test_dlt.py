@@ -1,4 +1,3 @@
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scenes import random_points, random_rig, same_up_to_scale

@@ -15,7 +15,6 @@ from octojax.geometry import (
     triangulate,
 )
 
-
 RIG3 = random_rig(np.random.default_rng(99), V=3)
 
 
@@ -131,7 +130,7 @@ def test_gradients_match_finite_differences(normalize):
         _, jvp = jax.jvp(f, (P, xn), (dP, dx))
         np.testing.assert_allclose(jvp, fd, rtol=1e-5, atol=1e-9)
         w = jnp.asarray(rng.normal(size=X.shape))
-        gP, gx = jax.grad(lambda P, p: jnp.sum(w * f(P, p)), argnums=(0, 1))(P, xn)
+        gP, gx = jax.grad(lambda P, p, w=w: jnp.sum(w * f(P, p)), argnums=(0, 1))(P, xn)
         np.testing.assert_allclose(jnp.sum(gP * dP) + jnp.sum(gx * dx), jnp.sum(w * fd),
                                    rtol=1e-5, atol=1e-9)
 
