@@ -35,9 +35,11 @@ from octojax.geometry.epipolar import camera_centre_homogeneous
 _TINY = 1e-30
 
 
-def _adjugate_sym4(M):
-    """Adjugate of symmetric 4×4 matrices (..., 4, 4) by 2×2 sub-determinants."""
-    m = [[M[..., i, j] for j in range(4)] for i in range(4)]
+def _adjugate_sym4(m):
+    """Adjugate of symmetric 4×4 matrices given as nested lists of (...) arrays ``m[i][j]``.
+
+    Uses 2×2 sub-determinants of the top and bottom row pairs (Laplace expansion).
+    """
     s0 = m[0][0] * m[1][1] - m[1][0] * m[0][1]
     s1 = m[0][0] * m[1][2] - m[1][0] * m[0][2]
     s2 = m[0][0] * m[1][3] - m[1][0] * m[0][3]
@@ -50,7 +52,7 @@ def _adjugate_sym4(M):
     c2 = m[2][0] * m[3][3] - m[3][0] * m[2][3]
     c1 = m[2][0] * m[3][2] - m[3][0] * m[2][2]
     c0 = m[2][0] * m[3][1] - m[3][0] * m[2][1]
-    a = [
+    return [
         [m[1][1] * c5 - m[1][2] * c4 + m[1][3] * c3,
          -m[0][1] * c5 + m[0][2] * c4 - m[0][3] * c3,
          m[3][1] * s5 - m[3][2] * s4 + m[3][3] * s3,
@@ -68,22 +70,30 @@ def _adjugate_sym4(M):
          -m[3][0] * s3 + m[3][1] * s1 - m[3][2] * s0,
          m[2][0] * s3 - m[2][1] * s1 + m[2][2] * s0],
     ]
-    return jnp.stack([jnp.stack(row, axis=-1) for row in a], axis=-2)
 
 
 def _unit(v):
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    return v / jnp.sqrt(jnp.where(n2 < _TINY, 1.0, n2))
+    n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]
+    inv = jax.lax.rsqrt(jnp.where(n2 < _TINY, 1.0, n2))
+    return [c * inv for c in v]
 
 
-def _smallest_eigenvector_psd4(M, num_iter: int = 2):
-    """Unit eigenvector of the smallest eigenvalue of symmetric PSD (..., 4, 4) matrices."""
-    adj = _adjugate_sym4(M)
-    diag = jnp.diagonal(adj, axis1=-2, axis2=-1)
-    j = jnp.argmax(diag, axis=-1)
-    v = _unit(jnp.take_along_axis(adj, j[..., None, None], axis=-1)[..., 0])
+def _smallest_eigenvector_psd4(m, num_iter: int = 2):
+    """Unit eigenvector of the smallest eigenvalue of symmetric PSD 4×4 matrices.
+
+    ``m[i][j]`` are (...) arrays; returns four (...) arrays. The adjugate's column with the
+    largest diagonal entry starts ``num_iter`` multiplications by the adjugate.
+    """
+    adj = _adjugate_sym4(m)
+    best = jnp.argmax(jnp.stack([adj[j][j] for j in range(4)], axis=-1), axis=-1)
+    v = [
+        jnp.where(best == 0, adj[i][0],
+                  jnp.where(best == 1, adj[i][1], jnp.where(best == 2, adj[i][2], adj[i][3])))
+        for i in range(4)
+    ]
+    v = _unit(v)
     for _ in range(num_iter):
-        v = _unit(jnp.einsum("...ij,...j->...i", adj, v))
+        v = _unit([sum(adj[i][j] * v[j] for j in range(4)) for i in range(4)])
     return v
 
 
@@ -171,22 +181,32 @@ def _triangulate(P, x, valid, normalize):
     x = jnp.where(valid[..., None], x, 0.0)
     if normalize:
         P, T, S = _conditioners(P)
-        xh = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
-        x = jnp.einsum("vij,...vj->...vi", T, xh)[..., :2]
         P = T @ P @ S
+        P = P / jnp.sqrt(jnp.sum(P * P))  # a global scale: same minimiser, O(1) entries
     w = valid.astype(x.dtype)
-    rows = P.reshape((1,) * (x.ndim - 2) + P.shape)  # (1…, V, 3, 4)
-    a = x[..., 0:1] * rows[..., 2, :] - rows[..., 0, :]  # (..., V, 4)
-    b = x[..., 1:2] * rows[..., 2, :] - rows[..., 1, :]
-    M = jnp.einsum("...v,...vi,...vj->...ij", w, a, a) + jnp.einsum(
-        "...v,...vi,...vj->...ij", w, b, b
-    )
-    Xh = _smallest_eigenvector_psd4(M)
+    V = P.shape[0]
+    # M = Σ_v w_v (a_v a_vᵀ + b_v b_vᵀ), a_v = x_v p3 − p1, b_v = y_v p3 − p2; one (...) array
+    # per entry so that XLA fuses everything into one elementwise loop over the points.
+    m = [[None] * 4 for _ in range(4)]
+    for v in range(V):
+        xv, yv, wv = x[..., v, 0], x[..., v, 1], w[..., v]
+        if normalize:
+            xv, yv = T[v, 0, 0] * xv + T[v, 0, 2], T[v, 1, 1] * yv + T[v, 1, 2]
+        a = [xv * P[v, 2, k] - P[v, 0, k] for k in range(4)]
+        b = [yv * P[v, 2, k] - P[v, 1, k] for k in range(4)]
+        for i in range(4):
+            for j in range(i, 4):
+                term = wv * (a[i] * a[j] + b[i] * b[j])
+                m[i][j] = term if m[i][j] is None else m[i][j] + term
+    for i in range(4):
+        for j in range(i):
+            m[i][j] = m[j][i]
+    Xh = _smallest_eigenvector_psd4(m)
     if normalize:
-        Xh = jnp.einsum("ij,...j->...i", S, Xh)
-    h = Xh[..., 3:]
+        Xh = [sum(S[i, j] * Xh[j] for j in range(4)) for i in range(4)]
+    h = Xh[3]
     h = jnp.where(jnp.abs(h) < _TINY, _TINY, h)
-    X = Xh[..., :3] / h
+    X = jnp.stack([Xh[0] / h, Xh[1] / h, Xh[2] / h], axis=-1)
     enough = jnp.sum(valid, axis=-1) >= 2
     return jnp.where(enough[..., None], X, jnp.nan)
 
