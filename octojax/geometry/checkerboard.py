@@ -197,15 +197,10 @@ def calibrate_checkerboard(
 
 def _rms_with_octojax(K, D, rvecs, tvecs, obj, img_pts) -> float:
     """RMS reprojection error of the board views, projected by our Camera model."""
-    K = jnp.asarray(K)
     sq = []
     for rv, tv, pts in zip(rvecs, tvecs, img_pts, strict=True):
-        cam = Camera.from_krt(K, jnp.eye(3, dtype=K.dtype), jnp.asarray(tv.ravel()),
-                              distortion=jnp.asarray(D))
-        cam = Camera(cam.focal, cam.principal, jnp.asarray(rv.ravel()), cam.translation,
-                     skew=cam.skew, distortion=cam.distortion)
-        r = np.asarray(cam.project(jnp.asarray(obj, dtype=K.dtype))) - pts[:, 0, :]
+        cam = Camera([K[0, 0], K[1, 1]], [K[0, 2], K[1, 2]], rv.ravel(), tv.ravel(),
+                     skew=K[0, 1], distortion=D)
+        r = np.asarray(cam.project(jnp.asarray(obj, dtype=cam.focal.dtype))) - pts[:, 0, :]
         sq.append(np.sum(r * r, axis=1))
     return float(np.sqrt(np.mean(np.concatenate(sq))))
-
-
