@@ -6,6 +6,7 @@ from octojax.geometry.camera import (
     decompose_projection,
     depth,
     distort,
+    homogeneous,
     intrinsic_matrix,
     look_at,
     normalize_projection,
@@ -29,7 +30,6 @@ from octojax.geometry.epipolar import (
     camera_centre_homogeneous,
     epipolar_lines,
     fundamental_from_projections,
-    homogeneous,
     optimal_two_view_correction,
     sampson_distance,
 )

@@ -210,7 +210,7 @@ def project(P: Float[Array, "3 4"], points_world: Float[Array, "... 3"]) -> Floa
     """
     check_trailing_shape("P", P, (3, 4))
     check_trailing_shape("points_world", points_world, (3,))
-    h = _homogeneous(jnp.asarray(points_world)) @ jnp.swapaxes(jnp.asarray(P), -1, -2)
+    h = homogeneous(jnp.asarray(points_world)) @ jnp.swapaxes(jnp.asarray(P), -1, -2)
     return _dehomogenize(h)
 
 
@@ -220,7 +220,9 @@ def depth(P: Float[Array, "3 4"], points_world: Float[Array, "... 3"]) -> Float[
     return jnp.asarray(points_world) @ Pn[..., 2, :3] + Pn[..., 2, 3]
 
 
-def _homogeneous(x):
+def homogeneous(x: Float[Array, "... D"]) -> Float[Array, "... D+1"]:
+    """Append a 1 to each point."""
+    x = jnp.asarray(x)
     return jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
 
 
@@ -324,7 +326,7 @@ class Camera(eqx.Module):
     def to_camera(self, points_world: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
         """World → camera coordinates. Single (unbatched) camera; points (..., 3)."""
         Rt = jnp.concatenate([self.R, self.translation[:, None]], axis=1)
-        return _homogeneous(jnp.asarray(points_world)) @ Rt.T
+        return homogeneous(jnp.asarray(points_world)) @ Rt.T
 
     def project(self, points_world: Float[Array, "... 3"]) -> Float[Array, "... 2"]:
         """World points (..., 3) → distorted pixel coordinates (..., 2). Single camera."""

@@ -11,14 +11,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from octojax.geometry._checks import check_trailing_shape
+from octojax.geometry.camera import homogeneous
 
 _TINY = 1e-30
-
-
-def homogeneous(points: Float[Array, "... D"]) -> Float[Array, "... D+1"]:
-    """Append a 1 to each point."""
-    points = jnp.asarray(points)
-    return jnp.concatenate([points, jnp.ones_like(points[..., :1])], axis=-1)
 
 
 def _unit_frobenius(P):

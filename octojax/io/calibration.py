@@ -86,8 +86,6 @@ _OPENCV_DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2"
 # these costs seconds on first use.
 _camera_from_projection = jax.jit(Camera.from_projection)
 _projections = jax.jit(lambda cameras: cameras.P)
-_rotation_matrix = jax.jit(rotation_matrix)
-_rotation_vector = jax.jit(rotation_vector)
 
 _K_WHAT = "3×3 intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
 _D_WHAT = "5 distortion coefficients [k1, k2, p1, p2, k3]"
@@ -783,7 +781,7 @@ def _read_opencv(path: Path) -> Rig:
             raise CalibrationFileError(
                 f"{path}: field `R` is not a rotation matrix (RᵀR = I, det R = +1); got"
                 f" {R.tolist()}.")
-        rvec = np.asarray(_rotation_vector(jnp.asarray(R)), np.float64)
+        rvec = np.asarray(rotation_vector(jnp.asarray(R)), np.float64)
     T = _cv_shaped(T.reshape(-1) if T.ndim == 2 and 1 in T.shape else T, "T", path,
                    "3×1 translation", ((3,),))
     records[0].update(rvec=np.zeros(3), tvec=np.zeros(3))
@@ -803,7 +801,7 @@ def _write_opencv(data: dict, path: Path) -> None:
             f"{path}: OpenCV FileStorage picks YAML/XML from the suffix; use one of"
             f" {', '.join(_OPENCV_WRITE_SUFFIXES)}."
         )
-    Rs = np.asarray(_rotation_matrix(jnp.asarray(data["rvec"])), np.float64)
+    Rs = np.asarray(rotation_matrix(jnp.asarray(data["rvec"])), np.float64)
     t = data["tvec"]
     R = Rs[1] @ Rs[0].T
     T = t[1] - R @ t[0]
