@@ -269,7 +269,10 @@ class Camera(eqx.Module):
     distortion: Float[Array, "... 5"]
 
     def __init__(self, focal, principal, rotation, translation, skew=0.0, distortion=None):
-        self.focal = jnp.asarray(focal)
+        focal = jnp.asarray(focal)
+        if not jnp.issubdtype(focal.dtype, jnp.floating):
+            focal = focal.astype(float)  # integer focal lengths must not truncate the rest
+        self.focal = focal
         self.principal = jnp.asarray(principal, dtype=self.focal.dtype)
         self.rotation = jnp.asarray(rotation, dtype=self.focal.dtype)
         self.translation = jnp.asarray(translation, dtype=self.focal.dtype)

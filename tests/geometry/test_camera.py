@@ -129,6 +129,12 @@ def test_float32_stays_float32():
     assert rig.P.dtype == jnp.float32
 
 
+def test_integer_arguments_become_floats():
+    cam = Camera([500, 500], [320, 240], [0, 0, 0], [0, 0, 1000])
+    assert jnp.issubdtype(cam.principal.dtype, jnp.floating)
+    np.testing.assert_allclose(cam.project(np.array([[0.5, 0.25, 0.0]])), [[320.25, 240.125]])
+
+
 def test_bad_input_messages():
     with pytest.raises(InputError, match="Camera.focal"):
         Camera([1.0, 2.0, 3.0], [0, 0], [0, 0, 0], [0, 0, 1])
