@@ -326,11 +326,13 @@ class Camera(eqx.Module):
         return -(jnp.swapaxes(self.R, -1, -2) @ self.translation[..., None])[..., 0]
 
     # -- maps
+    @eqx.filter_jit
     def to_camera(self, points_world: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
         """World → camera coordinates. Single (unbatched) camera; points (..., 3)."""
         Rt = jnp.concatenate([self.R, self.translation[:, None]], axis=1)
         return homogeneous(jnp.asarray(points_world)) @ Rt.T
 
+    @eqx.filter_jit
     def project(self, points_world: Float[Array, "... 3"]) -> Float[Array, "... 2"]:
         """World points (..., 3) → distorted pixel coordinates (..., 2). Single camera."""
         check_trailing_shape("points_world", points_world, (3,))
@@ -350,6 +352,7 @@ class Camera(eqx.Module):
         x = (points_image[..., 0] - self.principal[0] - self.skew * y) / self.focal[0]
         return jnp.stack([x, y], axis=-1)
 
+    @eqx.filter_jit
     def undistort_points(self, points_image: Float[Array, "... 2"], num_iter: int = 10):
         """Distorted pixels (..., 2) → the pixels an ideal pinhole camera (same K) would see.
 

@@ -68,11 +68,13 @@ class Rig(eqx.Module):
         """Pinhole projection matrices (V, 3, 4)."""
         return self.cameras.P
 
+    @eqx.filter_jit
     def project(self, points_world: Float[Array, "... 3"]) -> Float[Array, "... V 2"]:
         """World points (..., 3) → distorted pixels in every view (..., V, 2)."""
         out = jax.vmap(lambda c: c.project(points_world))(self.cameras)  # (V, ..., 2)
         return jnp.moveaxis(out, 0, -2)
 
+    @eqx.filter_jit
     def undistort_points(self, points_image: Float[Array, "... V 2"]) -> Float[Array, "... V 2"]:
         """Distorted pixels per view (..., V, 2) → ideal pinhole pixels (..., V, 2)."""
         x = jnp.moveaxis(jnp.asarray(points_image), -2, 0)

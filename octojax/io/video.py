@@ -1,0 +1,256 @@
+"""Grayscale videos and image folders: read as (T, H, W) float32 in [0, 1], write losslessly.
+
+Videos are written as FFV1 in an ``.avi`` container (lossless, byte-deterministic for
+identical input); image folders as zero-padded PNGs. Reading accepts any video OpenCV can
+decode, or a folder of images sorted by name.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from octojax.errors import InputError
+from octojax.io.images import expand_image_list
+
+
+def _to_uint8(frames: np.ndarray, what: str) -> np.ndarray:
+    """(T, H, W) float in [0, 1] (rounded to 1/255) or uint8 → (T, H, W) uint8."""
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or 0 in frames.shape:
+        raise InputError(
+            f"{what}: frames must be a non-empty (T, H, W) grayscale array, got shape "
+            f"{frames.shape}."
+        )
+    if frames.dtype == np.uint8:
+        return np.ascontiguousarray(frames)
+    if not np.issubdtype(frames.dtype, np.floating):
+        raise InputError(
+            f"{what}: frames must be float in [0, 1] or uint8, got dtype {frames.dtype}; "
+            "convert them first."
+        )
+    if not np.all(np.isfinite(frames)):
+        raise InputError(f"{what}: frames contain NaN or inf.")
+    return np.round(np.clip(frames, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
+    """Write grayscale frames as a lossless FFV1 ``.avi`` video.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file; must end in ``.avi``. Parent folders are created.
+    frames : (T, H, W) array
+        Float in [0, 1] (quantised with ``round(clip(f, 0, 1) * 255)``) or uint8.
+    fps : float
+        Frame rate in frames per second (> 0).
+
+    Returns
+    -------
+    Path
+        The written file.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".avi":
+        raise InputError(
+            f"{path}: write_video writes FFV1 in an .avi container; use a .avi suffix."
+        )
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise InputError(f"{path}: fps must be a positive number, got {fps!r}.")
+    data = _to_uint8(frames, str(path))
+    _, h, w = data.shape
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), float(fps), (w, h),
+                             isColor=False)
+    if not writer.isOpened():
+        raise InputError(
+            f"{path}: OpenCV could not open an FFV1 video writer; check that the folder is "
+            "writable and that OpenCV was built with FFmpeg."
+        )
+    try:
+        for frame in data:
+            writer.write(frame)
+    finally:
+        writer.release()
+    return path
+
+
+def write_image_folder(folder: str | Path, frames: np.ndarray, prefix: str = "frame") -> Path:
+    """Write grayscale frames as PNGs ``{prefix}0000.png``, ``{prefix}0001.png``, ….
+
+    Parameters
+    ----------
+    folder : str or Path
+        Output folder; created if missing.
+    frames : (T, H, W) array
+        Float in [0, 1] (quantised as in :func:`write_video`) or uint8.
+    prefix : str
+        File name prefix; the index is zero-padded to at least 4 digits.
+
+    Returns
+    -------
+    Path
+        The folder.
+    """
+    folder = Path(folder)
+    data = _to_uint8(frames, str(folder))
+    folder.mkdir(parents=True, exist_ok=True)
+    digits = max(4, len(str(len(data) - 1)))
+    for i, frame in enumerate(data):
+        out = folder / f"{prefix}{i:0{digits}d}.png"
+        if not cv2.imwrite(str(out), frame):
+            raise InputError(f"{out}: OpenCV could not write the image; check the folder.")
+    return folder
+
+
+def _to_gray_float(img: np.ndarray, where: str) -> np.ndarray:
+    """(H, W), (H, W, 3) BGR or (H, W, 4) BGRA image of any integer depth → (H, W) float32."""
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    elif img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+    elif img.ndim != 2:
+        raise InputError(f"{where}: unsupported image layout {img.shape}.")
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / np.float32(255.0)
+    if img.dtype == np.uint16:
+        return img.astype(np.float32) / np.float32(65535.0)
+    if np.issubdtype(img.dtype, np.floating):
+        return np.clip(img.astype(np.float32), 0.0, 1.0)
+    raise InputError(f"{where}: unsupported pixel type {img.dtype}; convert to 8 or 16 bit.")
+
+
+def _check_range(frames: tuple[int, int] | None, n: int, where: str) -> tuple[int, int]:
+    if frames is None:
+        return 0, n
+    try:
+        start, stop = (int(v) for v in frames)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: frames must be a (start, stop) pair, got {frames!r}.") from None
+    if not 0 <= start < stop <= n:
+        raise InputError(
+            f"{where}: frames=({start}, {stop}) is out of range; it has {n} frame(s), so "
+            f"need 0 <= start < stop <= {n}."
+        )
+    return start, stop
+
+
+def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.ndarray:
+    """Read a video file or a folder of images as grayscale frames.
+
+    Parameters
+    ----------
+    path : str or Path
+        A video file OpenCV can decode, or a folder of images (png/jpg/jpeg/bmp/tif/tiff,
+        sorted by name). Colour frames are converted to gray.
+    frames : (start, stop), optional
+        Half-open frame range to read; default all frames.
+
+    Returns
+    -------
+    (T, H, W) float32 array
+        Intensities in [0, 1].
+    """
+    path = Path(path)
+    if path.is_dir():
+        paths = expand_image_list(path)
+        start, stop = _check_range(frames, len(paths), str(path))
+        out = []
+        for p in paths[start:stop]:
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise InputError(f"{p}: not a readable image (OpenCV could not decode it).")
+            gray = _to_gray_float(img, str(p))
+            if out and gray.shape != out[0].shape:
+                raise InputError(
+                    f"{p}: image is {gray.shape[1]}x{gray.shape[0]} but {paths[start]} is "
+                    f"{out[0].shape[1]}x{out[0].shape[0]}; all images in {path} must have the "
+                    "same size."
+                )
+            out.append(gray)
+        return np.stack(out)
+    if not path.is_file():
+        raise InputError(f"{path}: file or folder not found.")
+    cap = _open_capture(path)
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        if n <= 0 and frames is not None:
+            raise InputError(
+                f"{path}: the video does not report its frame count, so frames={frames!r} "
+                "cannot be checked; read all frames and slice instead."
+            )
+        start, stop = _check_range(frames, n, str(path)) if n > 0 else (0, None)
+        for i in range(start):
+            if not cap.grab():
+                raise InputError(f"{path}: frame {i} could not be decoded.")
+        out = []
+        i = start
+        while stop is None or i < stop:
+            ok, img = cap.read()
+            if not ok:
+                if stop is None:
+                    break
+                raise InputError(
+                    f"{path}: frame {i} could not be decoded (the file reports {n} frames); "
+                    "the video may be truncated or damaged."
+                )
+            out.append(_to_gray_float(img, f"{path}, frame {i}"))
+            i += 1
+    finally:
+        cap.release()
+    if not out:
+        raise InputError(f"{path}: no frames could be decoded.")
+    return np.stack(out)
+
+
+def _open_capture(path: Path) -> cv2.VideoCapture:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        cap.release()
+        raise InputError(
+            f"{path}: not a readable video (OpenCV could not open it); check the file and "
+            "codec, or pass a folder of images."
+        )
+    return cap
+
+
+def video_info(path: str | Path) -> tuple[int, int, int, float | None]:
+    """Frame count, size and frame rate without decoding the frames.
+
+    Parameters
+    ----------
+    path : str or Path
+        A video file or a folder of images (as for :func:`read_video`).
+
+    Returns
+    -------
+    n_frames, width, height : int
+        Count as reported by the container (may be approximate for some codecs); size in
+        pixels.
+    fps : float or None
+        Frames per second; None for image folders or when the video does not say.
+    """
+    path = Path(path)
+    if path.is_dir():
+        paths = expand_image_list(path)
+        img = cv2.imread(str(paths[0]), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError(f"{paths[0]}: not a readable image (OpenCV could not decode it).")
+        return len(paths), int(img.shape[1]), int(img.shape[0]), None
+    if not path.is_file():
+        raise InputError(f"{path}: file or folder not found.")
+    cap = _open_capture(path)
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+    finally:
+        cap.release()
+    return n, w, h, (fps if math.isfinite(fps) and fps > 0 else None)
