@@ -1,6 +1,7 @@
 """The ``octojax`` command line.
 
 ``octojax demo``                      the built-in demo on a synthetic scene
+``octojax synth OUTDIR``              render a synthetic recording with ground truth
 ``octojax calibrate checkerboard``    a rig from checkerboard images (one image list per camera)
 ``octojax calibrate object``          cameras from a calibration object's 3D points and 2D marks
 """
@@ -19,11 +20,12 @@ from octojax.errors import InputError
 log = logging.getLogger("octojax")
 
 
-def _setup(verbose: bool) -> None:
+def _setup(verbose: bool, x64: bool) -> None:
     import jax
 
     # Calibration works in pixels and millimetres: float64 keeps the DLT and LM well conditioned.
-    jax.config.update("jax_enable_x64", True)
+    # Rendering and tracking are fine (and twice as fast) in float32.
+    jax.config.update("jax_enable_x64", x64)
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(levelname)s %(message)s")
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # "no TPU" chatter
@@ -76,6 +78,29 @@ def cmd_demo(args) -> int:
         ("triangulated with", "median", "p95", "max"),
     )
     print("\nwrote:\n  " + "\n  ".join(res.files))
+    return 0
+
+
+def cmd_synth(args) -> int:
+    import time
+
+    from octojax.io.scene import write_scene
+    from octojax.synth import make_scene
+
+    t0 = time.perf_counter()
+    log.info("rendering %s (%s), %d views x %d frames, seed %d", args.preset, args.difficulty,
+             args.views, args.frames, args.seed)
+    scene = make_scene(args.preset, args.difficulty, views=args.views, frames=args.frames,
+                       fps=args.fps, size=args.size, distortion=args.distortion,
+                       baseline_deg=args.baseline, seed=args.seed)
+    t1 = time.perf_counter()
+    files = write_scene(scene, args.outdir, video_format=args.video_format,
+                        preview=args.preview)
+    t2 = time.perf_counter()
+    print(f"rendered in {t1 - t0:.1f} s, wrote in {t2 - t1:.1f} s:")
+    for path in files.values():
+        print(f"  {path}")
+    print(f"next: octojax track {Path(args.outdir) / 'config.toml'} --out RESULTS")
     return 0
 
 
@@ -140,6 +165,24 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demo)
 
+    sy = sub.add_parser("synth", help="render a synthetic recording with ground truth")
+    sy.add_argument("outdir", type=Path, help="output folder")
+    sy.add_argument("--preset", choices=("reach", "curl", "swing"), default="reach",
+                    help="movement model (default reach)")
+    sy.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
+    sy.add_argument("--views", type=int, default=2, help="cameras (default 2)")
+    sy.add_argument("--frames", type=int, default=20, help="frames (default 20)")
+    sy.add_argument("--fps", type=float, default=20.0, help="frames per second (default 20)")
+    sy.add_argument("--size", type=_size, default=(640, 480), help="WIDTHxHEIGHT (640x480)")
+    sy.add_argument("--baseline", type=float, default=80.0,
+                    help="degrees between neighbouring cameras, 60-100 (default 80)")
+    sy.add_argument("--distortion", action="store_true", help="lenses with radial distortion")
+    sy.add_argument("--video-format", choices=("avi", "images"), default="avi",
+                    help="FFV1 .avi videos (default) or PNG image folders")
+    sy.add_argument("--preview", action="store_true", help="also write preview.png")
+    sy.add_argument("--seed", type=int, default=0)
+    sy.set_defaults(func=cmd_synth)
+
     c = sub.add_parser("calibrate", help="calibrate cameras")
     csub = c.add_subparsers(dest="source", required=True)
     formats = ("octojax", "dlt", "anipose", "opencv")
@@ -178,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    _setup(args.verbose)
+    _setup(args.verbose, x64=args.command in ("calibrate", "demo"))
     try:
         return args.func(args)
     except InputError as e:

@@ -301,7 +301,7 @@ def make_scene(
         # Rays for the box holding arm and body over the whole recording; the arm is then cast
         # per frame in a window of one fixed (bucketed) size per view: one compilation.
         x0, y0, x1, y1 = _crop_box(cam, centres.reshape(-1, 3), r_sph, body_centre, body_r,
-                                   size)
+                                   size, bucket=64)
         hc, wc = y1 - y0, x1 - x0
         gx, gy = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1))
         pix = np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float64)
@@ -314,8 +314,8 @@ def make_scene(
         body_col = body_alb * (0.35 + 0.65 * np.clip(b_n @ light, 0, 1))
         behind_arm = bg[y0:y1, x0:x1] * (1 - b_cov) + body_col * b_cov
         boxes = [_crop_box(cam, centres[f], r_sph, None, None, size) for f in range(frames)]
-        wh = min(hc, _bucket(max(b[3] - b[1] for b in boxes)))
-        ww = min(wc, _bucket(max(b[2] - b[0] for b in boxes)))
+        wh = min(hc, _bucket(max(b[3] - b[1] for b in boxes), 64))
+        ww = min(wc, _bucket(max(b[2] - b[0] for b in boxes), 64))
         for f in range(frames):
             fx0 = int(np.clip(boxes[f][0] - x0, 0, wc - ww))
             fy0 = int(np.clip(boxes[f][1] - y0, 0, hc - wh))
@@ -349,7 +349,7 @@ def make_scene(
             visible = (cov >= 0.5) & (arm_front | (bc < 0.5))
             masks[v, f, y0 + fy0:y0 + fy0 + wh, x0 + fx0:x0 + fx0 + ww] = visible
 
-    calib = _calibration_object(rig, lo, hi, size)
+    calib = _calibration_object(rig, lo - 20.0, hi + 20.0, size)
     notes = [_annotations(backbone2d[v], masks[v], move.radius, rig[v], move.backbone)
              for v in range(views)]
     params = dict(preset=preset, difficulty=difficulty, views=views, frames=frames, fps=fps,
@@ -360,11 +360,13 @@ def make_scene(
 
 
 def _bucket(n: int, step: int = 32) -> int:
+    """n rounded up to a multiple of step."""
     return int(-(-n // step) * step)
 
 
-def _crop_box(cam, centres, radii, body_centre, body_r, size, margin=6):
-    """Pixel box (x0, y0, x1, y1) holding the spheres (S, 3) and, if given, the body."""
+def _crop_box(cam, centres, radii, body_centre, body_r, size, margin=6, bucket=1):
+    """Pixel box (x0, y0, x1, y1) holding the spheres (S, 3) and, if given, the body; its
+    sides are grown to multiples of ``bucket`` (within the image) so views share shapes."""
     W, H = size
     pts = centres
     if body_centre is not None:
@@ -377,15 +379,35 @@ def _crop_box(cam, centres, radii, body_centre, body_r, size, margin=6):
     x1 = int(np.clip(np.ceil(uv[:, 0].max() + pad), 0, W))
     y0 = int(np.clip(np.floor(uv[:, 1].min() - pad), 0, H))
     y1 = int(np.clip(np.ceil(uv[:, 1].max() + pad), 0, H))
-    return x0, y0, max(x1, x0 + 1), max(y1, y0 + 1)
+    w, h = min(_bucket(max(x1 - x0, 1), bucket), W), min(_bucket(max(y1 - y0, 1), bucket), H)
+    x0, y0 = min(x0, W - w), min(y0, H - h)
+    return x0, y0, x0 + w, y0 + h
 
 
-def _calibration_object(rig, lo, hi, size, n=4) -> CalibrationObject:
-    """A 4×4×4 marker lattice spanning the workspace, imaged as bright dots by each camera."""
+def _calibration_object(rig, lo, hi, size) -> CalibrationObject:
+    """An L-shaped calibration frame around the workspace — a back wall (6 × 5 markers) facing
+    the cameras and a floor (4 × 6) in front of it — imaged as bright dots by each camera.
+    Two planes: non-coplanar, as the DLT needs, and markers that do not overlap in the images."""
     W, H = size
-    g = [np.linspace(lo[k], hi[k], n) for k in range(3)]
-    X, Y, Z = np.meshgrid(*g, indexing="ij")
-    world = np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
+    towards = np.asarray(rig.cameras.center).mean(0) - (lo + hi) / 2
+    ax = int(np.argmax(np.abs(towards)))  # the world axis pointing at the cameras
+    sign = np.sign(towards[ax])
+    others = [k for k in range(3) if k != ax]
+    up = 2 if ax != 2 else others[1]
+    side = [k for k in others if k != up][0]
+    back = lo[ax] if sign > 0 else hi[ax]
+    depth = max(hi[ax] - lo[ax], 0.5 * (hi[side] - lo[side]))
+    wall, floor = [], []
+    for a in np.linspace(lo[side], hi[side], 6):
+        for b in np.linspace(lo[up], hi[up], 5):
+            p = np.zeros(3)
+            p[ax], p[side], p[up] = back, a, b
+            wall.append(p)
+        for c in np.linspace(0.0, depth, 5)[1:]:
+            p = np.zeros(3)
+            p[ax], p[side], p[up] = back + sign * c, a, lo[up]
+            floor.append(p)
+    world = np.array(wall + floor)
     image = np.moveaxis(np.asarray(rig.project(jnp.asarray(world))), 1, 0)  # (V, N, 2)
     images = np.full((len(rig), H, W), 0.15, np.float32)
     yy, xx = np.mgrid[0:H, 0:W]
@@ -402,15 +424,24 @@ def _calibration_object(rig, lo, hi, size, n=4) -> CalibrationObject:
     return CalibrationObject(world, image, images)
 
 
-def _polygon_around(points, radius_px, size):
-    """Polygon (K, 2) around a set of pixels, grown by ``radius_px``."""
+def _polygon_around(tracks, radius_px, size):
+    """Polygon (K, 2) around the region swept by point tracks (T, m, 2), grown by radius_px
+    (T, m): every point as a disk and consecutive frames joined, so a moving tip gives one
+    region that follows its path (not a convex hull)."""
     W, H = size
     canvas = np.zeros((H, W), np.uint8)
-    for (x, y), r in zip(points, radius_px, strict=True):
-        cv2.circle(canvas, (int(round(x)), int(round(y))), int(np.ceil(r)), 255, -1)
+    T, m, _ = tracks.shape
+    for f in range(T):
+        for i in range(m):
+            r = int(np.ceil(radius_px[f, i]))
+            p = (int(round(tracks[f, i, 0])), int(round(tracks[f, i, 1])))
+            cv2.circle(canvas, p, r, 255, -1)
+            if f + 1 < T:
+                q = (int(round(tracks[f + 1, i, 0])), int(round(tracks[f + 1, i, 1])))
+                cv2.line(canvas, p, q, 255, 2 * r)
     contours, _ = cv2.findContours(canvas, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    hull = cv2.convexHull(np.concatenate(contours))
-    return hull[:, 0, :].astype(np.float64)
+    largest = max(contours, key=cv2.contourArea)
+    return cv2.approxPolyDP(largest, 1.5, True)[:, 0, :].astype(np.float64)
 
 
 def _annotations(b2d, masks, radius, cam, backbone3d) -> Annotations:
@@ -418,7 +449,7 @@ def _annotations(b2d, masks, radius, cam, backbone3d) -> Annotations:
 
     click: at the middle frame, the backbone point 30 % along the arm (inside the silhouette).
     polygons: around where the first / last 12 % of the arm moves over all frames, grown by the
-    arm's image radius plus 8 px.
+    arm's image radius plus 8 px, following the path (not a convex hull).
     """
     T, n, _ = b2d.shape
     H, W = masks.shape[1:]
@@ -429,6 +460,6 @@ def _annotations(b2d, masks, radius, cam, backbone3d) -> Annotations:
     depth = np.asarray(cam.to_camera(jnp.asarray(backbone3d)))[..., 2]  # (T, n)
     r_px = radius[None, :] * float(np.mean(np.asarray(cam.focal))) / depth
     m = max(2, int(round(0.12 * n)))
-    prox = _polygon_around(b2d[:, :m].reshape(-1, 2), (r_px[:, :m] + 8).ravel(), (W, H))
-    dist = _polygon_around(b2d[:, -m:].reshape(-1, 2), (r_px[:, -m:] + 8).ravel(), (W, H))
+    prox = _polygon_around(b2d[:, :m], r_px[:, :m] + 8, (W, H))
+    dist = _polygon_around(b2d[:, -m:], r_px[:, -m:] + 8, (W, H))
     return Annotations(click, prox, dist)
