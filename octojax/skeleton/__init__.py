@@ -1,6 +1,6 @@
 """Skeletons of silhouettes (paper §3.2): the Poisson skeletal measure, then backbone curves."""
 
-from octojax.skeleton.measure import skeletal_measure, skeletal_points
+from octojax.skeleton.measure import ridge_maxima, skeletal_measure, skeletal_points
 from octojax.skeleton.poisson import (
     PoissonParams,
     PoissonSolution,
@@ -14,6 +14,7 @@ __all__ = [
     "PoissonParams",
     "PoissonSolution",
     "poisson_operator",
+    "ridge_maxima",
     "skeletal_measure",
     "skeletal_points",
     "solve_poisson",

@@ -43,8 +43,49 @@ def skeletal_measure(U: Float[Array, "H W"], grad_floor: float = 1e-6):
     return kappa, kappa_tilde
 
 
+@jax.jit
+def ridge_maxima(U: Float[Array, "H W"], kappa_tilde: Float[Array, "H W"]) -> Bool[Array, "H W"]:
+    """Pixels where κ̃ is a local maximum across the medial ridge *(ours)*.
+
+    The ridge's normal is the eigenvector of the Hessian of U with the most negative
+    eigenvalue; κ̃ at the pixel is compared with κ̃ one pixel either way along it (bilinear).
+    On the tapered, thick parts of an arm κ̃ exceeds any fixed threshold in a band several
+    pixels wide; this keeps its crest (about one pixel wide).
+    """
+    U = jnp.asarray(U)
+    kt = jnp.asarray(kappa_tilde)
+    ux, uy = _central(U)
+    uxx, uxy = _central(ux)
+    _, uyy = _central(uy)
+    half_trace = 0.5 * (uxx + uyy)
+    disc = jnp.sqrt(jnp.maximum(half_trace**2 - (uxx * uyy - uxy * uxy), 0.0))
+    lam = half_trace - disc  # most negative eigenvalue
+    vx, vy = uxy, lam - uxx
+    n2 = vx * vx + vy * vy
+    degenerate = n2 < 1e-24  # isotropic or axis-aligned: use an axis
+    n = jnp.sqrt(jnp.where(degenerate, 1.0, n2))
+    axis_x = jnp.abs(uxx) >= jnp.abs(uyy)  # the axis of stronger (negative) curvature
+    vx = jnp.where(degenerate, jnp.where(axis_x, 1.0, 0.0), vx / n)
+    vy = jnp.where(degenerate, jnp.where(axis_x, 0.0, 1.0), vy / n)
+    yy, xx = jnp.mgrid[0 : U.shape[0], 0 : U.shape[1]].astype(U.dtype)
+    ahead = jax.scipy.ndimage.map_coordinates(kt, [yy + vy, xx + vx], order=1, mode="constant")
+    behind = jax.scipy.ndimage.map_coordinates(kt, [yy - vy, xx - vx], order=1,
+                                               mode="constant")
+    return (kt >= ahead) & (kt >= behind)
+
+
 def skeletal_points(
-    kappa_tilde: Float[Array, "H W"], mask: Bool[Array, "H W"], threshold: float = 2.0
+    kappa_tilde: Float[Array, "H W"],
+    mask: Bool[Array, "H W"],
+    threshold: float = 2.0,
+    U: Float[Array, "H W"] | None = None,
 ) -> Bool[Array, "H W"]:
-    """Pixels of the silhouette where κ̃ exceeds ``threshold`` (1–4 are typical): (H, W) bool."""
-    return (jnp.asarray(kappa_tilde) > threshold) & (jnp.asarray(mask) > 0)
+    """Skeletal points: silhouette pixels where κ̃ exceeds ``threshold`` (1–4 are typical).
+
+    With ``U`` (the Poisson solution), only the crest of that region is kept
+    (:func:`ridge_maxima`), so the points lie on the medial ridge. Returns (H, W) bool.
+    """
+    points = (jnp.asarray(kappa_tilde) > threshold) & (jnp.asarray(mask) > 0)
+    if U is not None:
+        points = points & ridge_maxima(U, kappa_tilde)
+    return points
