@@ -10,7 +10,6 @@ where U = 0, both measures are 0). Disk check: κ̃ = (R² − r²) / (2 r²).
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float

@@ -9,12 +9,12 @@ where L is the 5-point operator ``4u − Σ neighbours`` with zero values beyond
 ``M = diag(m)`` the mask. For a binary mask this is the masked Laplacian inside and the identity
 outside (so U = 0 there); for a soft mask m ∈ [0, 1] it stays symmetric positive definite, which
 is what makes U differentiable with respect to the mask. The solve is matrix-free conjugate
-gradients (our own PCG, see :func:`_solve_window` for why not ``lineax.CG``) preconditioned by one geometric
-multigrid V-cycle on masked grids — cell-centred coarsening (a coarse cell is inside when any of
-its four children is), damped Jacobi smoothing, bilinear prolongation and its adjoint as
-restriction, rediscretised coarse operators — which keeps the number of iterations nearly
-independent of the silhouette's size. Derivatives come from implicit differentiation of the
-linear solve (``jax.lax.custom_linear_solve``).
+gradients (our own PCG; :func:`_solve_window` says why not ``lineax.CG``), preconditioned by
+one geometric multigrid V-cycle on masked grids — cell-centred coarsening (a coarse cell is
+inside when any of its four children is), damped Jacobi smoothing, bilinear prolongation and
+its adjoint as restriction, rediscretised coarse operators — which keeps the number of
+iterations nearly independent of the silhouette's size. Derivatives come from implicit
+differentiation of the linear solve (``jax.lax.custom_linear_solve``).
 
 Work happens on a crop: :func:`solve_poisson` takes the crop shape as a static parameter and
 slices the window holding the mask with ``lax.dynamic_slice``, so one recording (all frames
@@ -68,8 +68,8 @@ RESULT_MAX_STEPS = 1
 class PoissonSolution(eqx.Module):
     """U (H, W) float: the solution, 0 outside the mask; steps: CG iterations; residual:
     CG's final max-norm residual relative to ``max(b)`` (its recurrence; in float32 the residual
-    recomputed from U is limited by rounding, ≈ 1e-7 · 4 max U); empty: the mask had no pixel; result:
-    ``RESULT_SUCCESS`` (0) or ``RESULT_MAX_STEPS`` (1: CG stopped at ``max_steps``)."""
+    recomputed from U is limited by rounding, ≈ 1e-7 · 4 max U); empty: the mask had no pixel;
+    result: ``RESULT_SUCCESS`` (0) or ``RESULT_MAX_STEPS`` (1: CG stopped at ``max_steps``)."""
 
     U: Float[Array, "H W"]
     steps: Int[Array, ""]
@@ -217,7 +217,7 @@ def window_shape(bbox_shape, levels: int) -> tuple[int, int]:
 @functools.partial(jax.jit, static_argnames=("window",))
 def solve_poisson(
     mask: Float[Array, "H W"],
-    params: PoissonParams = PoissonParams(),
+    params: PoissonParams | None = None,
     window: tuple[int, int] | None = None,
     rhs: Float[Array, "H W"] | None = None,
 ) -> PoissonSolution:
@@ -227,7 +227,7 @@ def solve_poisson(
     ----------
     mask : (H, W) bool or float in [0, 1]
         The silhouette (a soft mask is allowed: the solution is differentiable in it).
-    params : PoissonParams
+    params : PoissonParams (default: ``PoissonParams()``)
     window : (h, w), static
         Crop holding the whole mask (sides multiples of ``2**(levels−1)``); it is placed around
         the mask's bounding box inside the image. None: the whole image, padded.
@@ -238,6 +238,7 @@ def solve_poisson(
     -------
     PoissonSolution with U (H, W). An empty mask gives U = 0 and ``empty = True``.
     """
+    params = PoissonParams() if params is None else params
     m = jnp.asarray(mask)
     m = m.astype(jnp.float32) if not jnp.issubdtype(m.dtype, jnp.floating) else m
     H, W = m.shape
@@ -264,7 +265,7 @@ def solve_poisson(
                            empty, result)
 
 
-def solve_poisson_stack(masks, params: PoissonParams = PoissonParams(),
+def solve_poisson_stack(masks, params: PoissonParams | None = None,
                         batch: str = "auto") -> PoissonSolution:
     """:func:`solve_poisson` over a stack (..., H, W) of masks (e.g. (V, T, H, W)).
 
@@ -275,6 +276,7 @@ def solve_poisson_stack(masks, params: PoissonParams = PoissonParams(),
     ``"auto"`` (vmap on GPU/TPU, map on CPU). Fields of the result have the leading axes of
     ``masks``.
     """
+    params = PoissonParams() if params is None else params
     masks = np.asarray(masks)
     if masks.ndim < 2:
         raise InputError(f"`masks` must have shape (..., H, W); got {masks.shape}.")
