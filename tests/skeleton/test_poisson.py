@@ -131,3 +131,13 @@ def test_gradients_wrt_rhs_and_soft_mask():
         eps = 1e-4
         fd = (f(z + eps * d) - f(z - eps * d)) / (2 * eps)
         assert float(jnp.sum(g * d)) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_restriction_is_the_adjoint_of_prolongation():
+    from octojax.skeleton.poisson import _prolong, _restrict
+
+    rng = np.random.default_rng(3)
+    c = jnp.asarray(rng.normal(size=(6, 10)))
+    f = jnp.asarray(rng.normal(size=(12, 20)))
+    assert float(jnp.sum(_prolong(c, (12, 20)) * f)) == pytest.approx(
+        float(jnp.sum(c * _restrict(f))), rel=1e-12)
