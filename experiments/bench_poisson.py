@@ -47,7 +47,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from octojax.skeleton import poisson as _poisson
-from octojax.skeleton.poisson import PoissonParams, solve_poisson_stack, window_shape
+from octojax.skeleton.poisson import (
+    PoissonParams,
+    largest_bbox,
+    solve_poisson_stack,
+    window_shape,
+)
 from octojax.synth.scene import make_scene
 
 TARGET = "target: octojax ≥ 2× faster than spsolve per recording at 1e-4 relative accuracy"
@@ -139,18 +144,6 @@ def rel_error(U_stack: np.ndarray, refs: list[np.ndarray], flat: np.ndarray) -> 
     return worst
 
 
-def bbox_extent(flat: np.ndarray) -> tuple[int, int]:
-    """Largest bounding box (rows, cols) over the stack, as solve_poisson_stack computes it."""
-    extent = [1, 1]
-    for k, a in enumerate((flat.any(axis=2), flat.any(axis=1))):
-        has = a.any(axis=1)
-        if has.any():
-            first = np.argmax(a[has], axis=1)
-            last = a.shape[1] - 1 - np.argmax(a[has][:, ::-1], axis=1)
-            extent[k] = int((last - first + 1).max())
-    return extent[0], extent[1]
-
-
 # ----------------------------------------------------------------------------- main
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -171,7 +164,7 @@ def main(argv=None) -> None:
     nf = flat.shape[0]
     pixels = flat.reshape(nf, -1).sum(axis=1)
     params = PoissonParams()
-    extent = bbox_extent(flat)
+    extent = largest_bbox(flat)
     window = window_shape(extent, params.levels)
     backend = jax.default_backend()
     dev_label = backend if backend == "cpu" else f"{backend}: {jax.devices()[0].device_kind}"

@@ -215,6 +215,19 @@ def _solve_window(m, params: PoissonParams, rhs=None):
     return U, steps, r, result
 
 
+def largest_bbox(masks: np.ndarray) -> tuple[int, int]:
+    """Largest bounding box (rows, cols) of the masks in a stack (B, H, W); (1, 1) if empty."""
+    masks = np.asarray(masks) > 0
+    extent = [1, 1]
+    for k, a in enumerate((masks.any(axis=2), masks.any(axis=1))):
+        has = a.any(axis=1)
+        if has.any():
+            first = np.argmax(a[has], axis=1)
+            last = a.shape[1] - 1 - np.argmax(a[has][:, ::-1], axis=1)
+            extent[k] = int((last - first + 1).max())
+    return extent[0], extent[1]
+
+
 def window_shape(bbox_shape, levels: int) -> tuple[int, int]:
     """Bucketed crop (h, w) for a bounding box (rows, cols): each side a whole number of
     ``2**(levels−1)`` blocks, the count rounded up to four significant bits (1…16, 18, 20, …,
@@ -298,14 +311,7 @@ def solve_poisson_stack(masks, params: PoissonParams | None = None,
         raise InputError(f"`batch` must be 'auto', 'vmap' or 'map'; got {batch!r}.")
     lead, (H, W) = masks.shape[:-2], masks.shape[-2:]
     flat = masks.reshape((-1, H, W))
-    extent = [1, 1]
-    for k, a in enumerate((flat.any(axis=2), flat.any(axis=1))):
-        has = a.any(axis=1)
-        if has.any():
-            first = np.argmax(a[has], axis=1)
-            last = a.shape[1] - 1 - np.argmax(a[has][:, ::-1], axis=1)
-            extent[k] = int((last - first + 1).max())
-    window = window_shape(extent, params.levels)
+    window = window_shape(largest_bbox(flat), params.levels)
     if batch == "auto":
         batch = "map" if jax.default_backend() == "cpu" else "vmap"
     sol = _solve_many(jnp.asarray(flat), params, window, batch)
