@@ -1,5 +1,14 @@
 """Skeletons of silhouettes (paper §3.2): the Poisson skeletal measure, then backbone curves."""
 
+from octojax.skeleton.backbone import (
+    FLAGS,
+    Backbone,
+    BackboneParams,
+    describe_flags,
+    trace_backbone,
+    track_backbones,
+)
+from octojax.skeleton.curve import resample_by_arc_length
 from octojax.skeleton.measure import ridge_maxima, skeletal_measure, skeletal_points
 from octojax.skeleton.poisson import (
     PoissonParams,
@@ -9,8 +18,18 @@ from octojax.skeleton.poisson import (
     solve_poisson_stack,
     window_shape,
 )
+from octojax.skeleton.strokes import prune, thin
 
 __all__ = [
+    "FLAGS",
+    "Backbone",
+    "BackboneParams",
+    "describe_flags",
+    "prune",
+    "resample_by_arc_length",
+    "thin",
+    "trace_backbone",
+    "track_backbones",
     "PoissonParams",
     "PoissonSolution",
     "poisson_operator",

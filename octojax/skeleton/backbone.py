@@ -421,3 +421,48 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     used_fraction = count / jnp.maximum(n_total, 1)
     return Backbone(curve, jnp.broadcast_to(ok, (params.n_points,)), flags,
                     jnp.where(ok, length, 0.0), jnp.where(ok, used_fraction, 0.0))
+
+
+def track_backbones(
+    points: Bool[Array, "T H W"],
+    masks: Bool[Array, "T H W"],
+    proximal: Float[Array, "P 2"] | None = None,
+    distal: Float[Array, "Q 2"] | None = None,
+    params: BackboneParams | None = None,
+    temporal: bool = False,
+) -> Backbone:
+    """Backbones of one view's recording: (T, H, W) skeletal points and silhouettes →
+    :class:`Backbone` with a leading T axis.
+
+    ``temporal=False`` (the paper): every frame alone, ``vmap`` over T. ``temporal=True``
+    *(ours)*: ``lax.scan`` over T with the last valid curve as a prior — stroke points farther
+    than ``params.max_jump`` from it are ignored, the first start is the point nearest its
+    middle, the orientation follows it when there are no polygons, and a curve moving farther
+    than ``max_jump`` is flagged ``jump``.
+    """
+    params = BackboneParams() if params is None else params
+    if (proximal is None) != (distal is None):
+        raise ValueError("track_backbones needs both polygons (proximal and distal) or neither.")
+    points = jnp.asarray(points, bool)
+    masks = jnp.asarray(masks, bool)
+    if points.ndim != 3 or points.shape != masks.shape:
+        raise ValueError("track_backbones needs points and masks of one shape (T, H, W); got "
+                         f"{points.shape} and {masks.shape}.")
+    prox = None if proximal is None else jnp.asarray(proximal, jnp.float32)
+    dist = None if distal is None else jnp.asarray(distal, jnp.float32)
+    return _track(points, masks, prox, dist, params, temporal)
+
+
+@eqx.filter_jit
+def _track(points, masks, prox, dist, params, temporal):
+    if not temporal:
+        return jax.vmap(lambda p, m: _trace(p, m, prox, dist, params, None, None))(points, masks)
+
+    def step(carry, frame):
+        prev, prev_ok = carry
+        result = _trace(frame[0], frame[1], prox, dist, params, prev, prev_ok)
+        ok = result.valid[0]
+        return (jnp.where(ok, result.curve, prev), prev_ok | ok), result
+
+    init = (jnp.zeros((params.n_points, 2), jnp.float32), jnp.array(False))
+    return lax.scan(step, init, (points, masks))[1]
