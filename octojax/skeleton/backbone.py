@@ -48,7 +48,7 @@ from octojax.skeleton.curve import (
     fit_smoothing_spline,
     resample_by_arc_length,
 )
-from octojax.skeleton.strokes import prune, thin
+from octojax.skeleton.strokes import euler_number, junction_points, prune, thin
 
 #: Per-frame flag bits of :class:`Backbone` (see :func:`describe_flags`).
 FLAGS = {
@@ -58,7 +58,10 @@ FLAGS = {
     "tip_not_reached": 8,  # the tip end is farther than ``reach`` from the distal polygon
     "gap_bridged": 16,  # the walk jumped a gap longer than ``th_dist``
     "truncated": 32,  # more stroke points than ``max_points``; the rest were ignored
-    "jump": 64,  # (tracking) the curve moved more than ``max_jump`` since the last frame
+    "jump": 64,  # (tracking) the curve moved more than ``max_jump`` (mean) since the last frame
+    "junction": 128,  # the curve passes a stroke junction (a coil, a touching part, clutter)
+    "points_left": 256,  # less than ``min_used`` of the stroke points lie on the curve
+    "coiled": 512,  # the silhouette encloses a hole (a coil, or parts touching): ambiguous
 }
 INVALID = FLAGS["empty"] | FLAGS["short"]
 
@@ -83,8 +86,9 @@ class BackboneParams(eqx.Module):
     trim_ends : trim the ends back to the centre of the end's inscribed disk (rounded ends).
     min_length : a shorter curve is flagged ``short`` and invalid.
     reach : an end this close to its polygon has reached it.
+    min_used : a smaller share of stroke points on the curve is flagged ``points_left``.
     max_jump : (tracking) stroke points farther than this from the previous curve are ignored,
-        and a curve moving farther than this is flagged ``jump``.
+        and a curve whose points move farther than this on average is flagged ``jump``.
     """
 
     prune_length: int = eqx.field(default=8, static=True)
@@ -101,7 +105,8 @@ class BackboneParams(eqx.Module):
     trim_ends: bool = eqx.field(default=True, static=True)
     min_length: float = 10.0
     reach: float = 5.0
-    max_jump: float = 25.0
+    min_used: float = 0.8
+    max_jump: float = 40.0
 
     def __check_init__(self):
         positive = ("th_dist", "gap_dist", "max_points", "n_starts", "n_basis", "history")
@@ -164,18 +169,34 @@ def _polygon_distance(points, polygon):
     return jnp.where(inside, 0.0, d)
 
 
+def pad_polygon(polygon, size: int | None = None) -> np.ndarray:
+    """A polygon (M, 2) padded to ``size`` vertices (default: M rounded up to a multiple of 32)
+    by repeating its last vertex; the zero-length edges change neither inside nor distance.
+    Padding to a few sizes keeps one compiled kernel for many polygons."""
+    polygon = np.asarray(polygon, np.float32)
+    if polygon.ndim != 2 or polygon.shape[1] != 2 or len(polygon) < 3:
+        raise ValueError("a polygon must have shape (M ≥ 3, 2) pixels (x, y); got"
+                         f" {polygon.shape}.")
+    size = -(-len(polygon) // 32) * 32 if size is None else size
+    if size < len(polygon):
+        raise ValueError(f"cannot pad a polygon of {len(polygon)} vertices to {size}.")
+    return np.concatenate([polygon, np.repeat(polygon[-1:], size - len(polygon), 0)])
+
+
 def _masked_std(x, ok):
     n = jnp.maximum(jnp.sum(ok), 1)
     mean = jnp.sum(jnp.where(ok, x, 0.0)) / n
     return jnp.sqrt(jnp.sum(jnp.where(ok, (x - mean) ** 2, 0.0)) / n)
 
 
-def _walk(first, second, used, pts, index, params: BackboneParams):
+def _walk(first, second, used, pts, index, inside, params: BackboneParams):
     """Aggregate from ``second`` onwards, away from ``first`` (eqs. 6–8).
 
     pts (K, 2) int32 stroke points; index (H + 2R, W + 2R) int32 point index per pixel (−1
-    where none, padded by R = ceil(gap_dist)); used (K,) bool. Returns (path (K,) int32
-    point indices starting [first, second, …], count, used, gap_bridged).
+    where none) and inside (H + 2R, W + 2R) bool silhouette, both padded by R =
+    ceil(gap_dist); used (K,) bool. A gap is bridged only along a straight line inside the
+    silhouette (never to debris beside it). Returns (path (K,) int32 point indices starting
+    [first, second, …], count, used, gap_bridged).
     """
     K = pts.shape[0]
     R = math.ceil(params.gap_dist)
@@ -185,6 +206,8 @@ def _walk(first, second, used, pts, index, params: BackboneParams):
     near_t = jnp.asarray(np.arctan2(near[:, 1], near[:, 0]), jnp.float32)
     far_d = jnp.asarray(np.hypot(far[:, 0], far[:, 1]), jnp.float32)
     far_t = jnp.asarray(np.arctan2(far[:, 1], far[:, 0]), jnp.float32)
+    along = np.linspace(0.0, 1.0, 2 + math.ceil(params.gap_dist))[1:-1]  # ≤ 1 px apart
+    line = np.round(far[:, None, :] * along[None, :, None]).astype(np.int32)  # (M, S, 2)
     max_turn = jnp.deg2rad(params.max_turn)
     gap_turn = jnp.deg2rad(params.gap_turn)
 
@@ -207,13 +230,19 @@ def _walk(first, second, used, pts, index, params: BackboneParams):
         score = jnp.where(ok, w_d * near_d + w_t * dev, jnp.inf)
         any_near = jnp.any(ok)
 
-        idx_far, ok_far = _candidates(index, used, c, far, R)
-        turn_far = jnp.abs(_wrap(far_t - theta_past))
-        ok_far = ok_far & (turn_far <= gap_turn)
-        score_far = jnp.where(ok_far, far_d / params.gap_dist + turn_far / gap_turn, jnp.inf)
+        def bridge(_):
+            idx_far, ok_far = _candidates(index, used, c, far, R)
+            turn_far = jnp.abs(_wrap(far_t - theta_past))
+            seen = jnp.all(inside[c[1] + R + line[..., 1], c[0] + R + line[..., 0]], axis=1)
+            ok_far = ok_far & (turn_far <= gap_turn) & seen
+            score_far = jnp.where(ok_far, far_d / params.gap_dist + turn_far / gap_turn,
+                                  jnp.inf)
+            return idx_far[jnp.argmin(score_far)], jnp.any(ok_far)
 
-        pick = jnp.where(any_near, idx[jnp.argmin(score)], idx_far[jnp.argmin(score_far)])
-        found = any_near | jnp.any(ok_far)
+        far_pick, far_found = lax.cond(any_near, lambda _: (jnp.int32(-1), jnp.array(False)),
+                                       bridge, None)
+        pick = jnp.where(any_near, idx[jnp.argmin(score)], far_pick)
+        found = any_near | far_found
         path = path.at[count].set(jnp.where(found, pick, -1))
         used = used.at[pick].set(used[pick] | found)
         return path, count + found.astype(jnp.int32), used, ~found, gap | (found & ~any_near)
@@ -231,7 +260,7 @@ def _candidates(index, used, c, offsets, R):
     return idx, (idx >= 0) & ~used[jnp.maximum(idx, 0)]
 
 
-def _walk_both_ways(start, pts, valid, index, params: BackboneParams):
+def _walk_both_ways(start, pts, valid, index, inside, params: BackboneParams):
     """Walk from a start point both ways; the joined path (K,) int32 and its length."""
     K = pts.shape[0]
     used = ~valid
@@ -240,8 +269,8 @@ def _walk_both_ways(start, pts, valid, index, params: BackboneParams):
     second = idx[jnp.argmax(ok)]  # the nearest neighbour (offsets are sorted by distance)
     isolated = ~jnp.any(ok)
     second = jnp.where(isolated, start, second)
-    a_path, a_count, used, a_gap = _walk(start, second, used, pts, index, params)
-    b_path, b_count, _, b_gap = _walk(second, start, used, pts, index, params)
+    a_path, a_count, used, a_gap = _walk(start, second, used, pts, index, inside, params)
+    b_path, b_count, _, b_gap = _walk(second, start, used, pts, index, inside, params)
     j = jnp.arange(K)
     from_b = b_path[jnp.clip(b_count - 1 - j, 0, K - 1)]
     from_a = a_path[jnp.clip(j - b_count + 2, 0, K - 1)]
@@ -266,11 +295,14 @@ def _clearance(mask, p, direction, max_len: float = 64.0, step: float = 0.5):
     return jnp.where(jnp.any(~inside, axis=1), t[first_out], max_len)
 
 
-def _trimmed_interval(dense, mask, window: float):
+def _trimmed_interval(dense, mask, window: float, chord: float = 4.0):
     """Arc-length interval [lo, hi] of a dense curve (m, 2) with both ends trimmed to where
     the clearance ahead equals the half-width (searched within ``window`` px of each end)."""
     s = arc_length(dense)
-    tangent = jnp.gradient(dense, axis=0)
+    # Chord directions over ±chord px of arc: robust to a hook in the last pixels.
+    def at(t):
+        return jnp.stack([jnp.interp(t, s, dense[:, 0]), jnp.interp(t, s, dense[:, 1])], -1)
+    tangent = at(s + chord) - at(s - chord)
     norm = jnp.linalg.norm(tangent, axis=-1, keepdims=True)
     tangent = tangent / jnp.where(norm > 0, norm, 1.0)
     normal = jnp.stack([-tangent[:, 1], tangent[:, 0]], -1)
@@ -310,12 +342,19 @@ def trace_backbone(
     if (proximal is None) != (distal is None):
         raise ValueError("trace_backbone needs both polygons (proximal and distal) or neither.")
     return _trace(jnp.asarray(points, bool), jnp.asarray(mask, bool),
-                  None if proximal is None else jnp.asarray(proximal, jnp.float32),
-                  None if distal is None else jnp.asarray(distal, jnp.float32),
+                  None if proximal is None else _as_polygon(proximal),
+                  None if distal is None else _as_polygon(distal),
                   params,
                   None if previous is None else jnp.asarray(previous, jnp.float32),
                   None if previous is None else jnp.asarray(
                       True if previous_valid is None else previous_valid, bool))
+
+
+def _as_polygon(polygon):
+    """Host polygons are padded to a bucketed size; traced ones (inside vmap) pass as they are."""
+    if isinstance(polygon, jax.core.Tracer):
+        return polygon
+    return jnp.asarray(pad_polygon(polygon))
 
 
 @eqx.filter_jit
@@ -324,6 +363,7 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     K = params.max_points
     R = math.ceil(params.gap_dist)
     strokes = prune(thin(points & mask), params.prune_length)
+    junctions = junction_points(strokes)
     n_total = jnp.sum(strokes)
     ys, xs = jnp.nonzero(strokes, size=K, fill_value=0)
     pts = jnp.stack([xs, ys], -1).astype(jnp.int32)  # (K, 2) (x, y)
@@ -359,8 +399,10 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
         cost = cost.at[0].set(jnp.where(previous_valid, to_middle, cost[0]))
     starts = jnp.argmin(jnp.where(valid[None], cost, jnp.inf), axis=1)
 
-    paths, counts, gaps = jax.vmap(lambda s: _walk_both_ways(s, pts, valid, index, params))(
-        starts)
+    inside = jnp.pad(mask, R)
+    # lax.map, not vmap: each walk's rare gap search then stays a real branch (lax.cond).
+    paths, counts, gaps = lax.map(
+        lambda s: _walk_both_ways(s, pts, valid, index, inside, params), starts)
 
     def ends_of(path, count):
         return ptsf[path[0]], ptsf[path[jnp.maximum(count - 1, 0)]]
@@ -413,12 +455,17 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
                            bit["base_not_reached"], 0)
         flags |= jnp.where(_polygon_distance(curve[-1:], distal)[0] > params.reach,
                            bit["tip_not_reached"], 0)
+    on_path = pts[jnp.maximum(path, 0)]
+    on_junction = jnp.any(on & junctions[on_path[:, 1], on_path[:, 0]])
+    flags |= jnp.where(on_junction, bit["junction"], 0)
+    flags |= jnp.where(euler_number(mask) < 1, bit["coiled"], 0)
+    used_fraction = count / jnp.maximum(n_total, 1)
+    flags |= jnp.where((n_total > 0) & (used_fraction < params.min_used), bit["points_left"], 0)
     if previous is not None:
-        moved = jnp.max(jnp.linalg.norm(curve - previous, axis=-1))
+        moved = jnp.mean(jnp.linalg.norm(curve - previous, axis=-1))
         flags |= jnp.where(previous_valid & (moved > params.max_jump), bit["jump"], 0)
     ok = (flags & INVALID) == 0
     curve = jnp.where(ok, curve, jnp.nan)
-    used_fraction = count / jnp.maximum(n_total, 1)
     return Backbone(curve, jnp.broadcast_to(ok, (params.n_points,)), flags,
                     jnp.where(ok, length, 0.0), jnp.where(ok, used_fraction, 0.0))
 
@@ -448,8 +495,8 @@ def track_backbones(
     if points.ndim != 3 or points.shape != masks.shape:
         raise ValueError("track_backbones needs points and masks of one shape (T, H, W); got "
                          f"{points.shape} and {masks.shape}.")
-    prox = None if proximal is None else jnp.asarray(proximal, jnp.float32)
-    dist = None if distal is None else jnp.asarray(distal, jnp.float32)
+    prox = None if proximal is None else _as_polygon(proximal)
+    dist = None if distal is None else _as_polygon(distal)
     return _track(points, masks, prox, dist, params, temporal)
 
 

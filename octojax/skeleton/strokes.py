@@ -34,6 +34,14 @@ def _count(image):
     return sum(n.astype(jnp.int32) for n in _neighbours(image))
 
 
+def _end_points(image):
+    """Stroke ends: pixels whose set neighbours form one run of at most three around them
+    (an isolated pixel, a line's last pixel, or a one-pixel bump beside a line)."""
+    b = _neighbours(image)
+    runs = sum((~b[i] & b[(i + 1) % 8]).astype(jnp.int32) for i in range(8))
+    return image & (runs <= 1) & (_count(image) <= 3)
+
+
 def _guo_hall_removable(image, first: bool):
     """Pixels Guo–Hall A1 deletes in one subiteration (``first`` or the second)."""
     b = _neighbours(image)
@@ -79,13 +87,48 @@ def _dilate(image):
 def prune(strokes: Bool[Array, "H W"], length: int = 8) -> Bool[Array, "H W"]:
     """Cut branches shorter than ``length`` pixels off (H, W) bool one-pixel strokes.
 
-    ``length`` end-point peels (pixels with at most one neighbour) remove every branch and
-    every whole stroke shorter than ``length``; the ends that survive then regrow up to
-    ``length`` pixels inside the original strokes, so long strokes keep their full length.
+    ``length`` rounds peel the end points (``_end_points``), recording the
+    round that removed each pixel: every branch and whole stroke shorter than ``length``
+    vanishes. The ends of longer strokes then grow back along the peeled pixels in reverse
+    round order (round ``length`` next to the survivors, then ``length − 1`` next to those,
+    …), so long strokes keep their full length and a short branch near an end stays cut.
     A closed loop has no end point and is kept.
     """
     strokes = jnp.asarray(strokes, bool)
-    peeled = lax.fori_loop(0, length, lambda _, im: im & (_count(im) > 1), strokes)
-    ends = peeled & (_count(peeled) == 1)
-    grown = lax.fori_loop(0, length, lambda _, im: _dilate(im) & strokes, ends)
-    return peeled | grown
+
+    def peel(k, state):
+        image, rounds = state
+        removed = _end_points(image)
+        return image & ~removed, jnp.where(removed, k + 1, rounds)
+
+    survivors, rounds = lax.fori_loop(0, length, peel,
+                                      (strokes, jnp.zeros(strokes.shape, jnp.int32)))
+
+    def regrow(i, state):
+        front, kept = state
+        front = (rounds == length - i) & _dilate(front)
+        return front, kept | front
+
+    _, kept = lax.fori_loop(0, length, regrow, (survivors, survivors))
+    return kept
+
+
+@jax.jit
+def junction_points(strokes: Bool[Array, "H W"]) -> Bool[Array, "H W"]:
+    """Stroke pixels with three or more 8-neighbours: where strokes branch or touch."""
+    strokes = jnp.asarray(strokes, bool)
+    return strokes & (_count(strokes) >= 3)
+
+
+@jax.jit
+def euler_number(mask: Bool[Array, "H W"]) -> Array:
+    """Euler number of a (H, W) bool mask, 8-connected foreground: components − holes.
+
+    Gray's bit-quad count over 2×2 windows, ``(n1 − n3 − 2 n_diagonal) / 4`` (Gray 1971,
+    IEEE Trans. Computers C-20:551, doi:10.1109/T-C.1971.223289).
+    """
+    p = jnp.pad(jnp.asarray(mask, bool), 1).astype(jnp.int32)
+    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+    n = a + b + c + d
+    diagonal = (n == 2) & (a == d)
+    return (jnp.sum(n == 1) - jnp.sum(n == 3) - 2 * jnp.sum(diagonal)) // 4

@@ -16,7 +16,7 @@ def add_clutter(points, masks, rng: np.random.Generator, debris: int = 3, branch
     """Return copies of ``points`` and ``masks`` (T, H, W) bool with clutter added per frame.
 
     debris : capsules (length 8–24 px, radius 2–4 px) with their axis as skeletal points,
-        placed ``debris_gap`` px beyond the silhouette, near its points (added to the mask too).
+        separated from the silhouette by a gap of ``debris_gap`` px (added to the mask too).
     branches : straight spurs of 3–7 px from ridge points, at 45–90° to the ridge, inside the
         silhouette. speckle : the share of silhouette pixels turned into isolated points.
     """
@@ -31,21 +31,23 @@ def add_clutter(points, masks, rng: np.random.Generator, debris: int = 3, branch
         canvas_p = points[f].astype(np.uint8)
         dist_out = cv2.distanceTransform((~masks[f]).astype(np.uint8), cv2.DIST_L2, 5)
         for _ in range(debris):
-            for _attempt in range(50):  # a spot the right distance outside the silhouette
+            for _attempt in range(50):  # a capsule the right distance outside the silhouette
                 c = ridge[rng.integers(len(ridge))] + rng.normal(0, 25, 2)
                 x, y = int(round(c[0])), int(round(c[1]))
-                if 0 <= x < W and 0 <= y < H and debris_gap[0] <= dist_out[y, x] <= debris_gap[1]:
+                if not (0 <= x < W and 0 <= y < H and debris_gap[0] <= dist_out[y, x]):
+                    continue
+                angle = rng.uniform(0, np.pi)
+                d = rng.uniform(4, 12) * np.array([np.cos(angle), np.sin(angle)])
+                p0 = tuple(int(v) for v in np.round([x, y] - d))
+                p1 = tuple(int(v) for v in np.round([x, y] + d))
+                r = int(rng.integers(2, 5))
+                blob = np.zeros((H, W), np.uint8)
+                cv2.line(blob, p0, p1, 1, 2 * r + 1)
+                gap = dist_out[blob > 0]
+                if gap.min() >= debris_gap[0] and gap.min() <= debris_gap[1]:
+                    canvas_m |= blob
+                    cv2.line(canvas_p, p0, p1, 1, 1)
                     break
-            else:
-                continue
-            angle = rng.uniform(0, np.pi)
-            half = rng.uniform(4, 12)
-            d = half * np.array([np.cos(angle), np.sin(angle)])
-            p0 = tuple(int(v) for v in np.round([x, y] - d))
-            p1 = tuple(int(v) for v in np.round([x, y] + d))
-            r = int(rng.integers(2, 5))
-            cv2.line(canvas_m, p0, p1, 1, 2 * r + 1)
-            cv2.line(canvas_p, p0, p1, 1, 1)
         for _ in range(branches):
             i = rng.integers(2, len(ridge) - 2)
             # the ridge's local direction: principal axis of the nearest ridge points
