@@ -52,7 +52,7 @@ from octojax.skeleton.strokes import euler_number, junction_points, prune, thin
 
 #: Per-frame flag bits of :class:`Backbone` (see :func:`describe_flags`).
 FLAGS = {
-    "empty": 1,  # no skeletal points: no curve
+    "empty": 1,  # no stroke points (none, or all pruned): no curve
     "short": 2,  # the curve is shorter than ``min_length``: no curve
     "base_not_reached": 4,  # the base end is farther than ``reach`` from the proximal polygon
     "tip_not_reached": 8,  # the tip end is farther than ``reach`` from the distal polygon
@@ -159,7 +159,7 @@ def _polygon_distance(points, polygon):
     ab = b - a  # (M, 2)
     ap = points[:, None, :] - a[None]  # (K, M, 2)
     ab2 = jnp.sum(ab * ab, -1)
-    t = jnp.clip(jnp.sum(ap * ab[None], -1) / jnp.where(ab2 > 0, ab2, 1.0), 0.0, 1.0)
+    t = jnp.clip(jnp.sum(ap * ab[None], -1) / jnp.where(ab2 > 0, ab2, 1.0)[None], 0.0, 1.0)
     d = jnp.min(jnp.linalg.norm(ap - t[..., None] * ab[None], axis=-1), axis=1)
     y = points[:, 1:2]
     straddles = (a[None, :, 1] > y) != (b[None, :, 1] > y)
@@ -209,6 +209,7 @@ def _walk(first, second, used, pts, index, inside, params: BackboneParams):
     along = np.linspace(0.0, 1.0, 2 + math.ceil(params.gap_dist))[1:-1]  # ≤ 1 px apart
     line = np.round(far[:, None, :] * along[None, :, None]).astype(np.int32)  # (M, S, 2)
     max_turn = jnp.deg2rad(params.max_turn)
+    rank = jnp.arange(len(near), dtype=jnp.float32) / len(near)
     gap_turn = jnp.deg2rad(params.gap_turn)
 
     def body(state):
@@ -227,7 +228,8 @@ def _walk(first, second, used, pts, index, inside, params: BackboneParams):
         dev = jnp.abs(_wrap(near_t - theta_exp))
         w_d = 1.0 / jnp.maximum(_masked_std(near_d, ok), 1e-3)
         w_t = 1.0 / jnp.maximum(_masked_std(dev, ok), 1e-3)
-        score = jnp.where(ok, w_d * near_d + w_t * dev, jnp.inf)
+        # + a tiny rank term: exact ties resolve the same way under any rounding (jit, eager)
+        score = jnp.where(ok, w_d * near_d + w_t * dev + 1e-4 * rank, jnp.inf)
         any_near = jnp.any(ok)
 
         def bridge(_):
@@ -389,15 +391,15 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     else:
         n = jnp.maximum(jnp.sum(valid), 1)
         centroid = jnp.sum(jnp.where(valid[:, None], ptsf, 0.0), 0) / n
-        spread = jnp.sqrt(jnp.sum(jnp.where(valid[:, None], (ptsf - centroid) ** 2, 0.0)) / n)
+        spread = jnp.sqrt(jnp.sum(jnp.where(valid[:, None], (ptsf - centroid[None]) ** 2, 0.0)) / n)
         shifts = jnp.linspace(-0.3, 0.3, params.n_starts) if params.n_starts > 1 else \
             jnp.zeros(1)
-        targets = centroid + shifts[:, None] * spread * jnp.array([1.0, 0.0])
+        targets = centroid[None] + shifts[:, None] * spread * jnp.array([[1.0, 0.0]])
         cost = jnp.linalg.norm(ptsf[None] - targets[:, None], axis=-1)
     if previous is not None:
-        to_middle = jnp.linalg.norm(ptsf - previous[previous.shape[0] // 2], axis=-1)
+        to_middle = jnp.linalg.norm(ptsf - previous[None, previous.shape[0] // 2], axis=-1)
         cost = cost.at[0].set(jnp.where(previous_valid, to_middle, cost[0]))
-    starts = jnp.argmin(jnp.where(valid[None], cost, jnp.inf), axis=1)
+    starts = jnp.argmin(jnp.where(valid[None], cost, jnp.inf), axis=1).astype(jnp.int32)
 
     inside = jnp.pad(mask, R)
     # lax.map, not vmap: each walk's rare gap search then stays a real branch (lax.cond).
@@ -425,7 +427,7 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     order = jnp.where(flip, jnp.clip(count - 1 - j, 0, K - 1), j)
     xy = ptsf[jnp.maximum(path[order], 0)]
     on = j < count
-    xy = jnp.where(on[:, None], xy, xy[jnp.maximum(count - 1, 0)])
+    xy = jnp.where(on[:, None], xy, xy[None, jnp.maximum(count - 1, 0)])
     s = arc_length(xy, on)
     total = s[count - 1]
     u = s / jnp.maximum(total, 1e-6)
@@ -459,6 +461,7 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     on_junction = jnp.any(on & junctions[on_path[:, 1], on_path[:, 0]])
     flags |= jnp.where(on_junction, bit["junction"], 0)
     flags |= jnp.where(euler_number(mask) < 1, bit["coiled"], 0)
+    flags = jnp.where(n_total == 0, bit["empty"], flags)
     used_fraction = count / jnp.maximum(n_total, 1)
     flags |= jnp.where((n_total > 0) & (used_fraction < params.min_used), bit["points_left"], 0)
     if previous is not None:

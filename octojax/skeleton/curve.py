@@ -35,8 +35,8 @@ def _cubic_bspline_basis(u, n_basis: int):
         ],
         axis=-1,
     )  # (m, 4): functions i .. i+3
-    cols = i[:, None] + jnp.arange(4)
-    return jnp.sum(w[..., None] * (cols[..., None] == jnp.arange(n_basis)), axis=1)
+    cols = i[:, None] + jnp.arange(4)[None, :]
+    return jnp.sum(w[..., None] * (cols[..., None] == jnp.arange(n_basis)[None, None, :]), axis=1)
 
 
 def fit_smoothing_spline(

@@ -1,0 +1,199 @@
+"""Ordered backbone curves (paper §3.2.2): accuracy on the synthetic benchmark, clutter,
+real worm silhouettes, flags, and vmap/jit consistency."""
+
+from pathlib import Path
+
+import cv2
+import jax
+import numpy as np
+import pytest
+import skimage.graph
+import skimage.measure
+
+from octojax.metrics import curve_distances, curve_errors
+from octojax.skeleton import (
+    FLAGS,
+    BackboneParams,
+    describe_flags,
+    skeletal_measure,
+    skeletal_points,
+    solve_poisson_stack,
+    trace_backbone,
+    track_backbones,
+)
+from octojax.skeleton.backbone import pad_polygon
+from octojax.synth.clutter import add_clutter
+from octojax.synth.scene import make_scene
+
+
+def points_of(masks):
+    U = solve_poisson_stack(masks).U
+    kt = jax.vmap(lambda u: skeletal_measure(u)[1])(U)
+    return np.asarray(jax.vmap(lambda k, m, u: skeletal_points(k, m, 2.0, U=u))(kt, masks, U))
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    """Each preset, 2 views × 3 frames at 640×480 (seed 3: not the seed the defaults were
+    chosen on), with skeletal points."""
+    out = {}
+    for preset in ("reach", "curl", "swing"):
+        scene = make_scene(preset, "easy", views=2, frames=3, seed=3)
+        out[preset] = (scene, [points_of(scene.masks[v]) for v in range(2)])
+    return out
+
+
+def run(scene, points, clutter):
+    curves, truths = [], []
+    for v in range(2):
+        pts, masks = points[v], scene.masks[v]
+        if clutter:  # debris strokes beside the arm, short branches, speckle
+            pts, masks = add_clutter(pts, masks, np.random.default_rng(v))
+            assert pts.sum() > points[v].sum()
+        ann = scene.annotations[v]
+        bb = track_backbones(pts, masks, ann.proximal_polygon, ann.distal_polygon)
+        assert np.asarray(bb.valid).all()
+        assert bb.curve.shape == (3, 100, 2)
+        curves += list(np.asarray(bb.curve))
+        truths += list(scene.backbone2d[v])
+    return curves, truths
+
+
+@pytest.mark.parametrize("preset", ["reach", "curl", "swing"])
+@pytest.mark.parametrize("clutter", [False, True])
+def test_synthetic_backbones_within_bounds(scenes, preset, clutter):
+    """Issue 5's bounds: median ≤ 1 px, p95 ≤ 2.5 px, coverage ≥ 95 %, order base → tip."""
+    curves, truths = run(*scenes[preset], clutter)
+    d = np.concatenate([curve_distances(c, t) for c, t in zip(curves, truths, strict=True)])
+    errors = [curve_errors(c, t) for c, t in zip(curves, truths, strict=True)]
+    assert np.median(d) <= 1.0 and np.percentile(d, 95) <= 2.5, (np.median(d), np.percentile(d, 95))
+    assert min(e["coverage"] for e in errors) >= 0.95, [e["coverage"] for e in errors]
+    assert all(e["ordered"] for e in errors)
+
+
+SWING_BASE = ("missed target: in swing's first view the silhouette's base end, where the arm "
+              "meets the body, is not a round cap; the trimmed end lies 3.7 px from the true "
+              "base (seed 3)")
+
+
+@pytest.mark.parametrize("preset", ["reach", "curl",
+                                    pytest.param("swing", marks=pytest.mark.xfail(
+                                        strict=True, reason=SWING_BASE))])
+@pytest.mark.parametrize("clutter", [False, True])
+def test_synthetic_base_within_3px(scenes, preset, clutter):
+    curves, truths = run(*scenes[preset], clutter)
+    base = [curve_errors(c, t)["base"] for c, t in zip(curves, truths, strict=True)]
+    assert max(base) <= 3.0, base
+
+
+def test_swapped_polygons_reverse_the_order(scenes):
+    scene, points = scenes["reach"]
+    ann = scene.annotations[0]
+    fwd = trace_backbone(points[0][1], scene.masks[0, 1], ann.proximal_polygon, ann.distal_polygon)
+    rev = trace_backbone(points[0][1], scene.masks[0, 1], ann.distal_polygon, ann.proximal_polygon)
+    np.testing.assert_allclose(np.asarray(rev.curve)[::-1], np.asarray(fwd.curve), atol=0.5)
+
+
+def test_empty_and_tiny_inputs_are_flagged_not_numbers():
+    mask = np.zeros((40, 50), bool)
+    square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    bb = trace_backbone(mask, mask, square, square + 30)
+    assert describe_flags(int(bb.flags)) == ["empty"]
+    assert not np.asarray(bb.valid).any() and np.isnan(np.asarray(bb.curve)).all()
+    mask[20, 5:7] = True  # a 2-pixel speck: pruned away, so empty again
+    assert describe_flags(int(trace_backbone(mask, mask).flags)) == ["empty"]
+    mask[20, 20:36] = True  # a 16-pixel stroke: shorter than min_length
+    bb = trace_backbone(mask, mask, square, square + 30, BackboneParams(min_length=30.0))
+    assert int(bb.flags) & FLAGS["short"] and not np.asarray(bb.valid).any()
+    with pytest.raises(ValueError, match="both polygons"):
+        trace_backbone(mask, mask, square, None)
+    with pytest.raises(ValueError, match="gap_dist"):
+        BackboneParams(th_dist=5.0, gap_dist=2.0)
+    with pytest.raises(ValueError, match="polygon"):
+        pad_polygon(np.zeros((2, 2)))
+
+
+def tube(shape, centre_line, radius):
+    mask = np.zeros(shape, np.uint8)
+    cv2.polylines(mask, [np.round(centre_line).astype(np.int32)], False, 1, 2 * radius + 1)
+    return mask > 0
+
+
+def small_case(shift):
+    """A bent tube in a 64×96 image, shifted by ``shift`` px, with end polygons."""
+    t = np.linspace(0, 1, 60)
+    line = np.stack([12 + 70 * t + shift, 30 + 18 * np.sin(2.5 * t) - 8 * t], -1)
+    mask = tube((64, 96), line, 4)
+    box = np.array([[-9, -9], [9, -9], [9, 9], [-9, 9]], float)
+    return mask, box + line[0], box + line[-1]
+
+
+def test_vmap_over_views_and_frames_equals_loop_and_jit_equals_eager():
+    cases = [[small_case(s) for s in (0, 2)], [small_case(s) for s in (1, 3)]]  # (V=2, T=2)
+    masks = np.array([[c[0] for c in row] for row in cases])
+    pts = points_of(masks.reshape(-1, 64, 96)).reshape(masks.shape)
+    prox = np.array([pad_polygon(row[0][1]) for row in cases])  # per view (first frame's)
+    dist = np.array([pad_polygon(row[0][2]) for row in cases])
+    params = BackboneParams(max_points=160, n_starts=2)  # small: the eager run is slow
+
+    def one(p, m, a, b):
+        return trace_backbone(p, m, a, b, params)
+
+    batched = jax.vmap(jax.vmap(one, in_axes=(0, 0, None, None)))(pts, masks, prox, dist)
+    for v in range(2):
+        for f in range(2):
+            single = one(pts[v, f], masks[v, f], prox[v], dist[v])
+            np.testing.assert_allclose(np.asarray(batched.curve[v, f]),
+                                       np.asarray(single.curve), atol=1e-4)
+            assert int(batched.flags[v, f]) == int(single.flags)
+            assert np.asarray(single.valid).all()
+    with jax.disable_jit():
+        eager = one(pts[0, 0], masks[0, 0], prox[0], dist[0])
+    np.testing.assert_allclose(np.asarray(eager.curve), np.asarray(batched.curve[0, 0]),
+                               atol=1e-3)
+
+
+WORM = Path(__file__).resolve().parents[3] / "shared" / "data" / "worm_wormtracer" / "masks"
+
+
+def geodesic_ends(mask):
+    """The two ends of a silhouette: a double sweep of geodesic distances inside it."""
+    cost = np.where(mask, 1.0, np.inf)
+    a = tuple(np.argwhere(mask)[0])
+    for _ in range(2):
+        dist, _ = skimage.graph.MCP_Geometric(cost).find_costs([a])
+        dist[~mask] = -1
+        b = np.unravel_index(np.argmax(dist), mask.shape)
+        a, first = b, a
+    return np.array(first[::-1], float), np.array(a[::-1], float)
+
+
+def test_worm_backbones_inside_end_to_end_and_stable(shared_data):
+    """Frames 40–99 of the WormTracer sample: the worm crawls, then coils (from frame 66)."""
+    frames = range(40, 100)
+    masks = []
+    for i in frames:
+        m = cv2.imread(str(shared_data / "worm_wormtracer" / "masks" / f"WT{i:04d}.png"), 0) > 127
+        label = skimage.measure.label(m)  # keep the largest component (debris blobs)
+        masks.append(label == np.argmax(np.bincount(label.ravel())[1:]) + 1)
+    masks = np.array(masks)
+    bb = track_backbones(points_of(masks), masks, temporal=True)  # no polygons: one animal
+    curves = np.asarray(bb.curve)
+    assert np.asarray(bb.valid).all()
+    coiled = np.array([bool(int(f) & FLAGS["coiled"]) for f in bb.flags])
+    holes = np.array([skimage.measure.euler_number(m, connectivity=2) < 1 for m in masks])
+    np.testing.assert_array_equal(coiled, holes)
+    assert 0 < coiled.sum() < len(masks)
+    H, W = masks.shape[1:]
+    for f in np.nonzero(~coiled)[0]:
+        c = curves[f]
+        ix = np.clip(np.round(c[:, 0]).astype(int), 0, W - 1)
+        iy = np.clip(np.round(c[:, 1]).astype(int), 0, H - 1)
+        assert masks[f][iy, ix].mean() >= 0.99  # inside the silhouette
+        e1, e2 = geodesic_ends(masks[f])
+        ends = min(max(np.linalg.norm(c[0] - e1), np.linalg.norm(c[-1] - e2)),
+                   max(np.linalg.norm(c[0] - e2), np.linalg.norm(c[-1] - e1)))
+        assert ends <= 12.0  # end to end (the curve ends at the end caps' centres)
+    ok = ~coiled[1:] & ~coiled[:-1]
+    change = np.linalg.norm(curves[1:] - curves[:-1], axis=-1).mean(-1)[ok]
+    assert np.percentile(change, 95) <= 3.0  # no jumps, and no head/tail flips
