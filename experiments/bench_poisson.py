@@ -12,12 +12,14 @@ mask pixel ``4 u_i − Σ_{neighbours j inside} u_j = 1``. The masks are the sil
 
 Rows:
 
-1. octojax ``solve_poisson_stack(masks)`` (float32, default ``PoissonParams``, ``batch="auto"``:
-   ``lax.map`` on CPU, ``vmap`` on GPU/TPU). The first call compiles; compile + first run is
+1. octojax ``solve_poisson_stack(masks)`` (float32, default ``PoissonParams``: rtol 1e-4,
+   which bounds the error by 1e-4 · max U; ``batch="auto"``: ``lax.map`` on CPU, ``vmap`` on
+   GPU/TPU). Masks travel as banded layouts (see ``poisson.BandPlan``), in at most two shapes
+   per orientation. The first call compiles; compile + first run is
    reported in the note. The ms/frame is the median of ``--repeats`` (≥ 3) warm calls on the
    whole stack (host array in, ``U`` ready on the device), divided by the number of frames.
 2. octojax with ``batch="vmap"`` (skipped with ``--no-extra``).
-3. octojax with ``PoissonParams(rtol=1e-4)`` (skipped with ``--no-extra``).
+3. octojax with ``PoissonParams(rtol=1e-5)``, ten times tighter (skipped with ``--no-extra``).
 4. scipy: per frame, the sparse matrix on the mask's pixels only (vectorised numpy, CSC) and
    ``scipy.sparse.linalg.spsolve``; time includes assembly; ms/frame = (sum over frames) /
    frames, the median over ``--repeats`` passes. This is the reference solution.
@@ -112,7 +114,7 @@ def run_pyamg(flat: np.ndarray):
 def _compiled_programs() -> int:
     """How many programs the stack solver's jit holds (−1 when JAX does not say)."""
     try:
-        return int(_poisson._solve_many._cache_size())
+        return int(_poisson._solve_groups._cache_size())
     except AttributeError:
         return -1
 
@@ -153,7 +155,7 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3, help="warm repetitions (≥ 3)")
     ap.add_argument("--no-extra", action="store_true",
-                    help="skip the batch='vmap' and rtol=1e-4 octojax rows")
+                    help="skip the batch='vmap' and rtol=1e-5 octojax rows")
     args = ap.parse_args(argv)
     repeats = max(3, args.repeats)
 
@@ -166,6 +168,11 @@ def main(argv=None) -> None:
     params = PoissonParams()
     extent = largest_bbox(flat)
     window = window_shape(extent, params.levels)
+    band = 2 ** (params.levels - 1)
+    groups = _poisson._group_plans(flat, band, 2)
+    cells = sum(nb * band * width * len(items) for _, nb, width, items in groups) / nf
+    layout = ", ".join(f"{len(items)}×({nb * band}×{width}{', transposed' if flip else ''})"
+                       for flip, nb, width, items in groups)
     backend = jax.default_backend()
     dev_label = backend if backend == "cpu" else f"{backend}: {jax.devices()[0].device_kind}"
 
@@ -190,7 +197,7 @@ def main(argv=None) -> None:
     configs = [("octojax", params, "auto")]
     if not args.no_extra:
         configs += [("octojax, batch=vmap", params, "vmap"),
-                    ("octojax, rtol=1e-4", PoissonParams(rtol=1e-4), "auto")]
+                    ("octojax, rtol=1e-5", PoissonParams(rtol=1e-5), "auto")]
     results = {}
     for name, prm, batch in configs:
         first, compiled, warm, sol = time_octojax(masks, prm, batch, repeats)
@@ -221,8 +228,10 @@ def main(argv=None) -> None:
     print(f"masks: make_scene({args.preset!r}, {args.difficulty!r}, views=2, "
           f"frames={args.frames}, seed={args.seed}).masks {masks.shape}; {nf} frames; "
           f"pixels inside: mean {pixels.mean():.0f}, min {pixels.min()}, max {pixels.max()}; "
-          f"largest bbox {extent[0]}×{extent[1]} → octojax window {window[0]}×{window[1]} "
-          f"(levels={params.levels}); timings: median of {repeats}")
+          f"largest bbox {extent[0]}×{extent[1]} (one bucketed window would be "
+          f"{window[0]}×{window[1]} = {window[0] * window[1]} cells); octojax banded layouts "
+          f"{layout}: mean {cells:.0f} cells/frame (levels={params.levels}); "
+          f"timings: median of {repeats}")
     print(TARGET)
     print()
     print("| method | dtype | ms/frame (warm) | speed-up vs spsolve | accuracy vs spsolve "

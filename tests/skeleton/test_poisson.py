@@ -141,3 +141,69 @@ def test_restriction_is_the_adjoint_of_prolongation():
     f = jnp.asarray(rng.normal(size=(12, 20)))
     assert float(jnp.sum(_prolong(c, (12, 20)) * f)) == pytest.approx(
         float(jnp.sum(c * _restrict(f))), rel=1e-12)
+
+
+def _random_band_rows(rng, nbands, band, level):
+    from octojax.skeleton.poisson import _level_rows
+
+    shifts = jnp.asarray(rng.integers(-1, 2, nbands))
+    return _level_rows(shifts, band, level)
+
+
+@pytest.mark.parametrize(("band", "level"), [(8, 1), (8, 2), (8, 3), (4, 1), (2, 1)])
+def test_banded_restriction_is_the_adjoint_of_prolongation(band, level):
+    from octojax.skeleton.poisson import _prolong, _restrict
+
+    rng = np.random.default_rng(4)
+    rows = _random_band_rows(rng, 5, band, level)  # the coarse grid's band shifts
+    hc = 5 * (band >> level)
+    c = jnp.asarray(rng.normal(size=(hc, 7)))
+    f = jnp.asarray(rng.normal(size=(2 * hc, 14)))
+    assert float(jnp.sum(_prolong(c, f.shape, rows) * f)) == pytest.approx(
+        float(jnp.sum(c * _restrict(f, rows))), rel=1e-12)
+
+
+def _arm_masks():
+    """Diagonal, bent and two-component masks; one lies along the columns (transposed)."""
+    yy, xx = np.mgrid[0:150, 0:190]
+    diag = np.abs(yy - 0.8 * xx - 10) < 9
+    bent = (np.abs(yy - 75 - 0.5 * np.abs(xx - 95)) < 7) & (xx > 20) & (xx < 175)
+    two = (np.hypot(xx - 40, yy - 40) < 20) | ((np.abs(xx - 150) < 6) & (yy > 60))
+    steep = np.abs(xx - 0.3 * yy - 60) < 8  # touches the top and bottom border
+    return np.stack([diag, bent, two, steep, np.zeros_like(diag)])
+
+
+def test_band_plans_cover_the_mask():
+    from octojax.skeleton.poisson import _group_plans
+
+    masks = _arm_masks()
+    for band in (4, 8, 16):
+        groups = _group_plans(masks, band, 2)
+        seen = set()
+        for flip, nb, width, items in groups:
+            for f, plan in items:
+                seen.add(f)
+                m = masks[f].T if flip else masks[f]
+                assert len(plan.offsets) <= nb and plan.width <= width
+                assert np.all(plan.offsets % band == 0)
+                assert np.all(np.abs(np.diff(plan.offsets)) <= band)
+                covered = np.zeros_like(m)
+                for k, off in enumerate(plan.offsets):
+                    r = plan.row0 + k * band
+                    covered[r:r + band, max(off, 0):off + plan.width] = True
+                assert np.all(covered[m])
+        assert seen == {0, 1, 2, 3}  # the empty frame has no plan
+
+
+@pytest.mark.parametrize("max_groups", [1, 2])
+def test_banded_stack_matches_spsolve(max_groups):
+    masks = _arm_masks()
+    sol = solve_poisson_stack(masks, max_groups=max_groups)
+    single = solve_poisson_stack(masks, batch="vmap", max_groups=max_groups)
+    np.testing.assert_allclose(sol.U, single.U, rtol=1e-5, atol=1e-5)
+    for f in range(4):
+        ref = spsolve_poisson(masks[f])
+        U = np.asarray(sol.U[f])
+        assert _rel(U, ref, masks[f]) < 1e-4 and np.all(U[~masks[f]] == 0)
+        assert int(sol.result[f]) == 0 and not bool(sol.empty[f])
+    assert bool(sol.empty[4]) and float(jnp.abs(sol.U[4]).max()) == 0.0
