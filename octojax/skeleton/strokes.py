@@ -87,11 +87,12 @@ def _dilate(image):
 def prune(strokes: Bool[Array, "H W"], length: int = 8) -> Bool[Array, "H W"]:
     """Cut branches shorter than ``length`` pixels off (H, W) bool one-pixel strokes.
 
-    ``length`` rounds peel the end points (``_end_points``), recording the
-    round that removed each pixel: every branch and whole stroke shorter than ``length``
-    vanishes. The ends of longer strokes then grow back along the peeled pixels in reverse
-    round order (round ``length`` next to the survivors, then ``length − 1`` next to those,
-    …), so long strokes keep their full length and a short branch near an end stays cut.
+    ``length`` rounds peel the end points (``_end_points``), recording the round that removed
+    each pixel: every branch shorter than ``length`` vanishes, and so does every whole stroke
+    shorter than ``2 · length`` (it is peeled from both ends). The ends of longer strokes then
+    grow back along the peeled pixels in reverse round order (round ``length`` next to the
+    survivors, then ``length − 1`` next to those, …), so long strokes keep their full length
+    and a short branch near an end stays cut.
     A closed loop has no end point and is kept.
     """
     strokes = jnp.asarray(strokes, bool)

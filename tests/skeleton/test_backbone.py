@@ -102,8 +102,8 @@ def test_empty_and_tiny_inputs_are_flagged_not_numbers():
     assert not np.asarray(bb.valid).any() and np.isnan(np.asarray(bb.curve)).all()
     mask[20, 5:7] = True  # a 2-pixel speck: pruned away, so empty again
     assert describe_flags(int(trace_backbone(mask, mask).flags)) == ["empty"]
-    mask[20, 20:36] = True  # a 16-pixel stroke: shorter than min_length
-    bb = trace_backbone(mask, mask, square, square + 30, BackboneParams(min_length=30.0))
+    mask[20, 10:40] = True  # a 30-pixel stroke: shorter than min_length
+    bb = trace_backbone(mask, mask, square, square + 30, BackboneParams(min_length=40.0))
     assert int(bb.flags) & FLAGS["short"] and not np.asarray(bb.valid).any()
     with pytest.raises(ValueError, match="both polygons"):
         trace_backbone(mask, mask, square, None)
