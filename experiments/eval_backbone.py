@@ -23,26 +23,17 @@ from __future__ import annotations
 
 import argparse
 
-import jax
 import numpy as np
 
 from octojax.metrics import curve_distances, curve_errors
 from octojax.skeleton import (
     BackboneParams,
     describe_flags,
-    skeletal_measure,
-    skeletal_points,
-    solve_poisson_stack,
+    skeletal_points_from_masks,
     track_backbones,
 )
 from octojax.synth.clutter import add_clutter
 from octojax.synth.scene import make_scene
-
-
-def skeleton_points(masks):
-    U = solve_poisson_stack(masks).U
-    kt = jax.vmap(lambda u: skeletal_measure(u)[1])(U)
-    return np.asarray(jax.vmap(lambda k, m, u: skeletal_points(k, m, 2.0, U=u))(kt, masks, U))
 
 
 def evaluate(preset, difficulty, frames, seed, clutter, temporal, params):
@@ -50,7 +41,7 @@ def evaluate(preset, difficulty, frames, seed, clutter, temporal, params):
     rows = []
     for v in range(2):
         masks = scene.masks[v]
-        points = skeleton_points(masks)
+        points = np.asarray(skeletal_points_from_masks(masks))
         if clutter:
             points, masks = add_clutter(points, masks, np.random.default_rng(seed * 10 + v))
         ann = scene.annotations[v]

@@ -9,7 +9,12 @@ from octojax.skeleton.backbone import (
     track_backbones,
 )
 from octojax.skeleton.curve import resample_by_arc_length
-from octojax.skeleton.measure import ridge_maxima, skeletal_measure, skeletal_points
+from octojax.skeleton.measure import (
+    ridge_maxima,
+    skeletal_measure,
+    skeletal_points,
+    skeletal_points_from_masks,
+)
 from octojax.skeleton.poisson import (
     PoissonParams,
     PoissonSolution,
@@ -36,6 +41,7 @@ __all__ = [
     "ridge_maxima",
     "skeletal_measure",
     "skeletal_points",
+    "skeletal_points_from_masks",
     "solve_poisson",
     "solve_poisson_stack",
     "window_shape",

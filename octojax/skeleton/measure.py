@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from octojax.skeleton.poisson import solve_poisson_stack
+
 
 def _central(f):
     """∂f/∂x, ∂f/∂y by central differences with zero values beyond the grid: (H, W) each."""
@@ -88,3 +90,16 @@ def skeletal_points(
     if U is not None:
         points = points & ridge_maxima(U, kappa_tilde)
     return points
+
+
+def skeletal_points_from_masks(masks, threshold: float = 2.0, poisson=None) -> Bool[Array, ...]:
+    """Masks (..., H, W) bool → skeletal points (..., H, W) bool on the medial ridge:
+    :func:`~octojax.skeleton.solve_poisson_stack` (``poisson``: its ``PoissonParams``), then
+    κ̃ (:func:`skeletal_measure`) and :func:`skeletal_points` with U, frame by frame."""
+    U = solve_poisson_stack(masks, poisson).U
+    shape = U.shape
+    U = U.reshape((-1,) + shape[-2:])
+    flat = jnp.asarray(masks, bool).reshape(U.shape)
+    points = jax.vmap(lambda u, m: skeletal_points(skeletal_measure(u)[1], m, threshold, U=u))(
+        U, flat)
+    return points.reshape(shape)

@@ -1,7 +1,6 @@
 """Ordered backbone curves (paper §3.2.2): accuracy on the synthetic benchmark, clutter,
 real worm silhouettes, flags, and vmap/jit consistency."""
 
-from pathlib import Path
 
 import cv2
 import jax
@@ -15,21 +14,13 @@ from octojax.skeleton import (
     FLAGS,
     BackboneParams,
     describe_flags,
-    skeletal_measure,
-    skeletal_points,
-    solve_poisson_stack,
+    skeletal_points_from_masks,
     trace_backbone,
     track_backbones,
 )
 from octojax.skeleton.backbone import pad_polygon
 from octojax.synth.clutter import add_clutter
 from octojax.synth.scene import make_scene
-
-
-def points_of(masks):
-    U = solve_poisson_stack(masks).U
-    kt = jax.vmap(lambda u: skeletal_measure(u)[1])(U)
-    return np.asarray(jax.vmap(lambda k, m, u: skeletal_points(k, m, 2.0, U=u))(kt, masks, U))
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +30,7 @@ def scenes():
     out = {}
     for preset in ("reach", "curl", "swing"):
         scene = make_scene(preset, "easy", views=2, frames=3, seed=3)
-        out[preset] = (scene, [points_of(scene.masks[v]) for v in range(2)])
+        out[preset] = (scene, [skeletal_points_from_masks(scene.masks[v]) for v in range(2)])
     return out
 
 
@@ -131,7 +122,7 @@ def small_case(shift):
 def test_vmap_over_views_and_frames_equals_loop_and_jit_equals_eager():
     cases = [[small_case(s) for s in (0, 2)], [small_case(s) for s in (1, 3)]]  # (V=2, T=2)
     masks = np.array([[c[0] for c in row] for row in cases])
-    pts = points_of(masks.reshape(-1, 64, 96)).reshape(masks.shape)
+    pts = skeletal_points_from_masks(masks.reshape(-1, 64, 96)).reshape(masks.shape)
     prox = np.array([pad_polygon(row[0][1]) for row in cases])  # per view (first frame's)
     dist = np.array([pad_polygon(row[0][2]) for row in cases])
     params = BackboneParams(max_points=160, n_starts=2)  # small: the eager run is slow
@@ -153,7 +144,6 @@ def test_vmap_over_views_and_frames_equals_loop_and_jit_equals_eager():
                                atol=1e-3)
 
 
-WORM = Path(__file__).resolve().parents[3] / "shared" / "data" / "worm_wormtracer" / "masks"
 
 
 def geodesic_ends(mask):
@@ -177,7 +167,8 @@ def test_worm_backbones_inside_end_to_end_and_stable(shared_data):
         label = skimage.measure.label(m)  # keep the largest component (debris blobs)
         masks.append(label == np.argmax(np.bincount(label.ravel())[1:]) + 1)
     masks = np.array(masks)
-    bb = track_backbones(points_of(masks), masks, temporal=True)  # no polygons: one animal
+    # no polygons: one animal, oriented by the temporal prior
+    bb = track_backbones(skeletal_points_from_masks(masks), masks, temporal=True)
     curves = np.asarray(bb.curve)
     assert np.asarray(bb.valid).all()
     coiled = np.array([bool(int(f) & FLAGS["coiled"]) for f in bb.flags])
