@@ -26,12 +26,11 @@ from octojax.synth.scene import make_scene
 @pytest.fixture(scope="module")
 def scenes():
     """Each preset, 2 views × 3 frames at 640×480 (seed 3: not the seed the defaults were
-    chosen on), with skeletal points."""
-    out = {}
-    for preset in ("reach", "curl", "swing"):
-        scene = make_scene(preset, "easy", views=2, frames=3, seed=3)
-        out[preset] = (scene, [skeletal_points_from_masks(scene.masks[v]) for v in range(2)])
-    return out
+    chosen on), with skeletal points (one Poisson stack for all, so one compilation)."""
+    made = {p: make_scene(p, "easy", views=2, frames=3, seed=3) for p in ("reach", "curl", "swing")}
+    masks = np.stack([s.masks for s in made.values()])  # (3, 2, 3, H, W)
+    points = np.asarray(skeletal_points_from_masks(masks))
+    return {p: (s, list(points[i])) for i, (p, s) in enumerate(made.items())}
 
 
 def run(scene, points, clutter):
@@ -125,7 +124,7 @@ def test_vmap_over_views_and_frames_equals_loop_and_jit_equals_eager():
     pts = skeletal_points_from_masks(masks.reshape(-1, 64, 96)).reshape(masks.shape)
     prox = np.array([pad_polygon(row[0][1]) for row in cases])  # per view (first frame's)
     dist = np.array([pad_polygon(row[0][2]) for row in cases])
-    params = BackboneParams(max_points=160, n_starts=2)  # small: the eager run is slow
+    params = BackboneParams(max_points=96, n_starts=1)  # small: the eager run is slow
 
     def one(p, m, a, b):
         return trace_backbone(p, m, a, b, params)
@@ -138,10 +137,13 @@ def test_vmap_over_views_and_frames_equals_loop_and_jit_equals_eager():
                                        np.asarray(single.curve), atol=1e-4)
             assert int(batched.flags[v, f]) == int(single.flags)
             assert np.asarray(single.valid).all()
-    with jax.disable_jit():
-        eager = one(pts[0, 0], masks[0, 0], prox[0], dist[0])
-    np.testing.assert_allclose(np.asarray(eager.curve), np.asarray(batched.curve[0, 0]),
-                               atol=1e-3)
+    # jit vs eager (every eager op compiles on its first use: ~40 s, whatever the size)
+    with jax.enable_x64(False):  # the users' default
+        jitted = one(pts[0, 0], masks[0, 0], prox[0], dist[0])
+        with jax.disable_jit():
+            eager = one(pts[0, 0], masks[0, 0], prox[0], dist[0])
+    assert int(eager.flags) == int(jitted.flags)
+    np.testing.assert_allclose(np.asarray(eager.curve), np.asarray(jitted.curve), atol=1e-3)
 
 
 
