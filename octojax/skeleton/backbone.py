@@ -232,19 +232,35 @@ def _walk(first, second, used, pts, index, inside, params: BackboneParams):
         score = jnp.where(ok, w_d * near_d + w_t * dev + 1e-4 * rank, jnp.inf)
         any_near = jnp.any(ok)
 
-        def bridge(_):
-            idx_far, ok_far = _candidates(index, used, c, far, R)
-            turn_far = jnp.abs(_wrap(far_t - theta_past))
-            seen = jnp.all(inside[c[1] + R + line[..., 1], c[0] + R + line[..., 0]], axis=1)
+        def bridge_from(b, theta):
+            """The best unused point up to gap_dist from b, within gap_turn of theta, seen
+            from b along a straight line inside the silhouette."""
+            idx_far, ok_far = _candidates(index, used, b, far, R)
+            turn_far = jnp.abs(_wrap(far_t - theta))
+            seen = jnp.all(inside[b[1] + R + line[..., 1], b[0] + R + line[..., 0]], axis=1)
             ok_far = ok_far & (turn_far <= gap_turn) & seen
             score_far = jnp.where(ok_far, far_d / params.gap_dist + turn_far / gap_turn,
                                   jnp.inf)
             return idx_far[jnp.argmin(score_far)], jnp.any(ok_far)
 
-        far_pick, far_found = lax.cond(any_near, lambda _: (jnp.int32(-1), jnp.array(False)),
-                                       bridge, None)
+        def bridge(_):
+            pick, found = bridge_from(c, theta_past)
+            # At a dead end (a stub left beside the stroke), step back and bridge from there,
+            # dropping the stub's last points from the path *(ours)*.
+            back = jnp.minimum(params.history, count - 2)
+            b = pts[path[count - 1 - back]]
+            hb = pts[path[jnp.maximum(count - 1 - back - params.history, 0)]]
+            past_b = (b - hb).astype(jnp.float32)
+            pick_b, found_b = bridge_from(b, jnp.arctan2(past_b[1], past_b[0]))
+            use_b = ~found & found_b & (back > 0)
+            return (jnp.where(use_b, pick_b, pick), found | use_b,
+                    jnp.where(use_b, back, 0).astype(jnp.int32))
+
+        far_pick, far_found, drop = lax.cond(
+            any_near, lambda _: (jnp.int32(-1), jnp.array(False), jnp.int32(0)), bridge, None)
         pick = jnp.where(any_near, idx[jnp.argmin(score)], far_pick)
         found = any_near | far_found
+        count = count - drop
         path = path.at[count].set(jnp.where(found, pick, -1))
         used = used.at[pick].set(used[pick] | found)
         return path, count + found.astype(jnp.int32), used, ~found, gap | (found & ~any_near)
@@ -341,22 +357,26 @@ def trace_backbone(
     Returns a :class:`Backbone`.
     """
     params = BackboneParams() if params is None else params
-    if (proximal is None) != (distal is None):
-        raise ValueError("trace_backbone needs both polygons (proximal and distal) or neither.")
-    return _trace(jnp.asarray(points, bool), jnp.asarray(mask, bool),
-                  None if proximal is None else _as_polygon(proximal),
-                  None if distal is None else _as_polygon(distal),
-                  params,
+    prox, dist = _polygons("trace_backbone", proximal, distal)
+    return _trace(jnp.asarray(points, bool), jnp.asarray(mask, bool), prox, dist, params,
                   None if previous is None else jnp.asarray(previous, jnp.float32),
                   None if previous is None else jnp.asarray(
                       True if previous_valid is None else previous_valid, bool))
 
 
-def _as_polygon(polygon):
-    """Host polygons are padded to a bucketed size; traced ones (inside vmap) pass as they are."""
-    if isinstance(polygon, jax.core.Tracer):
-        return polygon
-    return jnp.asarray(pad_polygon(polygon))
+def _polygons(caller, proximal, distal):
+    """Both polygons or neither; host polygons are padded to a bucketed size (one compiled
+    kernel for many), traced ones (inside vmap) pass as they are."""
+    if (proximal is None) != (distal is None):
+        raise ValueError(f"{caller} needs both polygons (proximal and distal) or neither.")
+    if proximal is None:
+        return None, None
+
+    def one(polygon):
+        return polygon if isinstance(polygon, jax.core.Tracer) else jnp.asarray(
+            pad_polygon(polygon))
+
+    return one(proximal), one(distal)
 
 
 @eqx.filter_jit
@@ -491,15 +511,12 @@ def track_backbones(
     than ``max_jump`` is flagged ``jump``.
     """
     params = BackboneParams() if params is None else params
-    if (proximal is None) != (distal is None):
-        raise ValueError("track_backbones needs both polygons (proximal and distal) or neither.")
+    prox, dist = _polygons("track_backbones", proximal, distal)
     points = jnp.asarray(points, bool)
     masks = jnp.asarray(masks, bool)
     if points.ndim != 3 or points.shape != masks.shape:
         raise ValueError("track_backbones needs points and masks of one shape (T, H, W); got "
                          f"{points.shape} and {masks.shape}.")
-    prox = None if proximal is None else _as_polygon(proximal)
-    dist = None if distal is None else _as_polygon(distal)
     return _track(points, masks, prox, dist, params, temporal)
 
 
