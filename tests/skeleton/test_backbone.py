@@ -61,9 +61,9 @@ def test_synthetic_backbones_within_bounds(scenes, preset, clutter):
     assert all(e["ordered"] for e in errors)
 
 
-SWING_BASE = ("missed target: in swing's first view the silhouette's base end, where the arm "
-              "meets the body, is not a round cap; the trimmed end lies 3.7 px from the true "
-              "base (seed 3)")
+SWING_BASE = ("missed target: in swing's first view the body hides part of the arm's base "
+              "cap (a ring of radius r − 1 px around the true base is 76 % visible); the "
+              "trimmed end lies up to 3.7 px from the true base (seed 3)")
 
 
 @pytest.mark.parametrize("preset", ["reach", "curl",
