@@ -61,7 +61,9 @@ FLAGS = {
     "jump": 64,  # (tracking) the curve moved more than ``max_jump`` (mean) since the last frame
     "junction": 128,  # the curve passes a stroke junction (a coil, a touching part, clutter)
     "points_left": 256,  # less than ``min_used`` of the stroke points lie on the curve
-    "coiled": 512,  # the silhouette encloses a hole (a coil, or parts touching): ambiguous
+    # the silhouette's Euler number (parts − holes) is < 1: for one part (the usual case once
+    # debris is removed), it encloses a hole — a coil, or parts touching: ambiguous
+    "coiled": 512,
 }
 INVALID = FLAGS["empty"] | FLAGS["short"]
 
