@@ -20,6 +20,7 @@ from octojax.geometry.checkerboard import (
     calibrate_checkerboard,
     find_checkerboard_corners,
 )
+from octojax.geometry.curve_matching import CurveMatch, match_curves
 from octojax.geometry.dlt import (
     calibrate_dlt,
     dlt_coefficients,
@@ -47,6 +48,8 @@ __all__ = [
     "Camera",
     "CameraFit",
     "CheckerboardCalibration",
+    "CurveMatch",
+    "match_curves",
     "calibrate_checkerboard",
     "find_checkerboard_corners",
     "fit_camera",

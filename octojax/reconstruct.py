@@ -1,0 +1,277 @@
+"""2D backbones of all views → one 3D backbone per frame (paper §3.3, Yekutieli et al. 2007).
+
+Per frame: the 2D curves (distorted pixels, as traced in the videos) are undistorted with each
+camera's lens model; the reference view's curve (the view with the most valid points) is
+matched to every other view along epipolar lines (:func:`~octojax.geometry.match_curves`);
+each reference point is triangulated from every view where it matched (linear N-view DLT,
+:func:`~octojax.geometry.triangulate`); the 3D points are smoothed by a robust P-spline and
+resampled to ``n_points`` equally spaced in arc length, base → tip. Per point, the
+reprojection error is the RMS over views of the distance (pixels) from the point's projection
+to that view's 2D backbone.
+
+Pure JAX, ``vmap`` over frames, differentiable with respect to the cameras.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Bool, Float, Int
+
+from octojax.errors import InputError
+from octojax.geometry import Rig, fundamental_from_projections, triangulate
+from octojax.geometry.curve_matching import match_curves
+from octojax.skeleton.curve import evaluate_spline, fit_smoothing_spline, resample_by_arc_length
+
+#: Per-frame flag bits of :class:`Backbone3D`.
+FLAGS = {
+    "view_missing": 1,  # some view has no 2D backbone in this frame (fewer views used)
+    "too_few_views": 2,  # fewer than two views have a 2D backbone: no curve
+    "few_matches": 4,  # less than ``min_matched`` of the reference points triangulated: no curve
+    "bridged": 8,  # some matches were interpolated (tangent epipolar lines, missed crossings)
+    "ends_unmatched": 16,  # an end of the reference curve found no match: the curve is shorter
+    "high_error": 32,  # some points reproject farther than ``max_error`` from a 2D backbone
+}
+INVALID = FLAGS["too_few_views"] | FLAGS["few_matches"]
+
+
+class ReconstructionParams(eqx.Module):
+    """Parameters of the 3D reconstruction (paper §3.3; the smoothing is *ours*).
+
+    n_points : points per 3D curve, equally spaced in arc length.
+    min_angle : degrees; epipolar crossings at a shallower angle are bridged (interpolated).
+    max_candidates : crossings per epipolar line considered.
+    n_basis, smoothing : the P-spline through the triangulated points (see
+        :func:`~octojax.skeleton.curve.fit_smoothing_spline`); the penalty is per unit data
+        weight. Defaults chosen on synthetic curves (movement seed 5, 0.5 px noise) among
+        n_basis 32/48 × smoothing 1/0.3; the tests use other seeds.
+    smoothing_2d : the same penalty for a refit of each view's 2D curve before matching (0:
+        none); our traced backbones are smooth already, other tools' may not be.
+    robust_iterations : re-weighting passes (Cauchy weights) against mismatched points.
+    min_matched : the least share of reference points that must triangulate for a valid curve.
+    max_error : pixels; points reprojecting farther from a 2D backbone are marked invalid.
+    """
+
+    n_points: int = eqx.field(default=100, static=True)
+    min_angle: float = 10.0
+    max_candidates: int = eqx.field(default=6, static=True)
+    n_basis: int = eqx.field(default=32, static=True)
+    smoothing: float = 0.3
+    smoothing_2d: float = 0.3
+    robust_iterations: int = eqx.field(default=2, static=True)
+    min_matched: float = 0.5
+    max_error: float = 5.0
+
+    def __check_init__(self):
+        if self.n_points < 2:
+            raise InputError(f"ReconstructionParams.n_points must be ≥ 2; got {self.n_points}.")
+        if not 0.0 <= float(self.min_matched) <= 1.0:
+            raise InputError("ReconstructionParams.min_matched must lie in [0, 1]; got "
+                             f"{self.min_matched}.")
+        if self.n_basis < 4:
+            raise InputError(f"ReconstructionParams.n_basis must be ≥ 4; got {self.n_basis}.")
+
+
+class Backbone3D(eqx.Module):
+    """3D backbones, base → tip (leading axes: frames).
+
+    points : (..., N, 3) world units (NaN where the frame failed); valid : (..., N);
+    reprojection_error : (..., N) pixels (RMS over the views with a 2D backbone);
+    flags : (...) bitmask of :data:`FLAGS`; length : (...) arc length; matched : (..., V) the
+    share of reference points matched in each view; reference : (...) the reference view.
+    """
+
+    points: Float[Array, "*batch N 3"]
+    valid: Bool[Array, "*batch N"]
+    reprojection_error: Float[Array, "*batch N"]
+    flags: Int[Array, "*batch"]
+    length: Float[Array, "*batch"]
+    matched: Float[Array, "*batch V"]
+    reference: Int[Array, "*batch"]
+
+
+def describe_flags(flags: int) -> list[str]:
+    """The names of the bits set in a :class:`Backbone3D`'s ``flags``."""
+    return [name for name, bit in FLAGS.items() if int(flags) & bit]
+
+
+def _forward_fill(points, ok):
+    """Replace each invalid point (n, D) by the last valid one before it (or the first one)."""
+    n = points.shape[0]
+    i = jnp.arange(n)
+    last = lax.cummax(jnp.where(ok, i, -1))
+    first = jnp.argmax(ok)
+    return points[jnp.where(last >= 0, last, first)]
+
+
+def _polyline_distance(points, curve, ok):
+    """Distance (n,) from points (n, 2) to the polyline (m, 2) through its valid points
+    (segments between two valid neighbours); a large value when none is valid."""
+    a, b = curve[:-1], curve[1:]
+    seg_ok = ok[:-1] & ok[1:]
+    ab = b - a
+    ab2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-12)
+    ap = points[:, None, :] - a[None]
+    t = jnp.clip(jnp.sum(ap * ab[None], -1) / ab2[None], 0.0, 1.0)
+    d = ap - t[..., None] * ab[None]
+    d2 = jnp.where(seg_ok[None], jnp.sum(d * d, -1), 1e12)
+    return jnp.sqrt(jnp.min(d2, axis=1) + 1e-24)
+
+
+def _smooth_resample(X, ok, params: ReconstructionParams):
+    """Robust P-spline through the valid 3D points (n, 3), resampled to ``n_points``."""
+    filled = _forward_fill(jnp.where(ok[:, None], X, 0.0), ok)
+    seg = jnp.sqrt(jnp.sum(jnp.diff(filled, axis=0) ** 2, axis=-1) + 1e-24)
+    s = jnp.concatenate([jnp.zeros((1,), X.dtype), jnp.cumsum(seg)])
+    s_lo = s[jnp.argmax(ok)]
+    s_hi = jnp.max(jnp.where(ok, s, -jnp.inf))
+    span = jnp.maximum(s_hi - s_lo, 1e-9)
+    u = jnp.clip((s - s_lo) / span, 0.0, 1.0)
+    w = ok.astype(X.dtype)
+    # the penalty is scaled per unit data weight, so smoothing means the same for any n
+    lam = params.smoothing * jnp.maximum(jnp.sum(w), 1.0) / X.shape[0]
+    Xz = jnp.where(ok[:, None], X, 0.0)
+    coef = fit_smoothing_spline(Xz, w, u, params.n_basis, lam)
+    for _ in range(params.robust_iterations):
+        r = jnp.sqrt(jnp.sum((evaluate_spline(coef, u) - Xz) ** 2, -1) + 1e-24)
+        # Cauchy scale: 2.5 median residuals, at least 0.2 % of the curve's length (noise-free
+        # data must not give all the weight to a few points)
+        med = jnp.nanmedian(jnp.where(ok, r, jnp.nan))
+        scale = jnp.maximum(2.5 * jnp.where(jnp.isfinite(med), med, 0.0), 2e-3 * span)
+        coef = fit_smoothing_spline(Xz, w / (1.0 + (r / scale) ** 2), u, params.n_basis, lam)
+    dense = evaluate_spline(coef, jnp.linspace(0.0, 1.0, 4 * params.n_points, dtype=X.dtype))
+    return resample_by_arc_length(dense, params.n_points)
+
+
+def reconstruct_frame(
+    P: Float[Array, "V 3 4"],
+    curves: Float[Array, "V N 2"],
+    valid: Bool[Array, "V N"],
+    params: ReconstructionParams | None = None,
+) -> Backbone3D:
+    """One frame: undistorted 2D backbones of V views (V, N, 2) with validity (V, N) → a
+    :class:`Backbone3D` (no leading axis). ``P``: (V, 3, 4) pinhole projections."""
+    params = ReconstructionParams() if params is None else params
+    return _reconstruct_frame(jnp.asarray(P), jnp.asarray(curves), jnp.asarray(valid, bool),
+                              params)
+
+
+def _smooth_2d(curve, ok, params: ReconstructionParams):
+    """A P-spline refit of one view's 2D curve (N, 2) over its arc length, resampled to its
+    own N points: removes pixel noise that would multiply epipolar crossings."""
+    if params.smoothing_2d <= 0:
+        return curve
+    n = curve.shape[0]
+    filled = _forward_fill(jnp.where(ok[:, None], curve, 0.0), ok)
+    seg = jnp.sqrt(jnp.sum(jnp.diff(filled, axis=0) ** 2, axis=-1) + 1e-24)
+    s = jnp.concatenate([jnp.zeros((1,), curve.dtype), jnp.cumsum(seg)])
+    s_lo, s_hi = s[jnp.argmax(ok)], jnp.max(jnp.where(ok, s, -jnp.inf))
+    u = jnp.clip((s - s_lo) / jnp.maximum(s_hi - s_lo, 1e-9), 0.0, 1.0)
+    w = ok.astype(curve.dtype)
+    lam = params.smoothing_2d * jnp.maximum(jnp.sum(w), 1.0) / n
+    coef = fit_smoothing_spline(jnp.where(ok[:, None], curve, 0.0), w, u, params.n_basis, lam)
+    # evaluate at each point's own parameter: the validity pattern is kept
+    return jnp.where(ok[:, None], evaluate_spline(coef, u), curve)
+
+
+def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
+    V, N = curves.shape[:2]
+    curves = jax.vmap(lambda c, ok: _smooth_2d(c, ok, params))(curves, valid)
+    counts = jnp.sum(valid, axis=1)
+    has_view = counts >= 2
+    ref = jnp.argmax(counts)
+    views = jnp.arange(V)
+    # F(ref, ref) is degenerate (and its gradient NaN): another view stands in for the
+    # reference itself, and that result is replaced below
+    other = jnp.where(views == ref, (ref + 1) % V, views)
+    F = jax.vmap(lambda Pb: fundamental_from_projections(P[ref], Pb))(P[other])  # (V, 3, 3)
+    c_ref, v_ref = curves[ref], valid[ref]
+    match = jax.vmap(lambda f, c, ok: match_curves(
+        f, c_ref, c, v_ref, ok, min_angle=params.min_angle,
+        max_candidates=params.max_candidates))(F, curves, valid)
+    is_ref = (views == ref)[:, None]
+    x = jnp.where(is_ref[..., None], c_ref[None], match.points)  # (V, N, 2)
+    ok = jnp.where(is_ref, v_ref[None], match.valid) & has_view[:, None]
+    bridged = jnp.any(match.bridged & ~is_ref & has_view[:, None])
+    X = triangulate(P, jnp.swapaxes(x, 0, 1), jnp.swapaxes(ok, 0, 1))  # (N, 3)
+    X_ok = jnp.all(jnp.isfinite(X), axis=-1)
+
+    n_views = jnp.sum(has_view)
+    enough = X_ok.sum() >= params.min_matched * jnp.maximum(v_ref.sum(), 1)
+    frame_ok = (n_views >= 2) & enough & (X_ok.sum() >= 4)
+    points = _smooth_resample(X, X_ok, params)
+
+    proj = jnp.einsum("vij,nj->nvi", P, jnp.concatenate(
+        [points, jnp.ones_like(points[:, :1])], axis=-1))
+    h = proj[..., 2:3]
+    proj = proj[..., :2] / jnp.where(jnp.abs(h) < 1e-12, 1e-12, h)
+    dist = jax.vmap(_polyline_distance, in_axes=(1, 0, 0), out_axes=1)(proj, curves, valid)
+    w = has_view.astype(points.dtype)[None, :]
+    err = jnp.sqrt(jnp.sum(w * dist**2, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0))
+    point_ok = frame_ok & (err <= params.max_error)
+
+    first_ref, last_ref = jnp.argmax(v_ref), N - 1 - jnp.argmax(v_ref[::-1])
+    ends_missing = (~X_ok[first_ref]) | (~X_ok[last_ref])
+    flags = (
+        jnp.where(n_views < V, FLAGS["view_missing"], 0)
+        | jnp.where(n_views < 2, FLAGS["too_few_views"], 0)
+        | jnp.where((n_views >= 2) & ~(enough & (X_ok.sum() >= 4)), FLAGS["few_matches"], 0)
+        | jnp.where(bridged, FLAGS["bridged"], 0)
+        | jnp.where(frame_ok & ends_missing, FLAGS["ends_unmatched"], 0)
+        | jnp.where(frame_ok & jnp.any(err > params.max_error), FLAGS["high_error"], 0)
+    ).astype(jnp.int32)
+    seg = jnp.sqrt(jnp.sum(jnp.diff(points, axis=0) ** 2, axis=-1) + 1e-24)
+    matched = jnp.sum(ok & v_ref[None], axis=1) / jnp.maximum(v_ref.sum(), 1)
+    return Backbone3D(
+        points=jnp.where(frame_ok, points, jnp.nan),
+        valid=point_ok,
+        reprojection_error=jnp.where(frame_ok, err, jnp.nan),
+        flags=flags,
+        length=jnp.where(frame_ok, jnp.sum(seg), jnp.nan),
+        matched=matched,
+        reference=ref.astype(jnp.int32),
+    )
+
+
+def reconstruct(
+    rig: Rig,
+    curves: Float[Array, "V T N 2"],
+    valid: Bool[Array, "V T N"],
+    params: ReconstructionParams | None = None,
+) -> Backbone3D:
+    """3D backbones of a recording from the 2D backbones of every view (paper §3.3).
+
+    Parameters
+    ----------
+    rig : the V calibrated cameras (lens distortion included).
+    curves : (V, T, N, 2) 2D backbones in the *distorted* images (as traced), base → tip.
+    valid : (V, T, N) bool; a view whose curve is invalid in a frame is left out there.
+    params : :class:`ReconstructionParams`.
+
+    Returns a :class:`Backbone3D` with a leading T axis. Differentiable with respect to the
+    rig's parameters (use it inside a loss to refine the calibration).
+    """
+    params = ReconstructionParams() if params is None else params
+    curves = jnp.asarray(curves)
+    valid = jnp.asarray(valid, bool)
+    if curves.ndim != 4 or curves.shape[-1] != 2:
+        raise InputError(f"`curves` must have shape (V, T, N, 2); got {curves.shape}.")
+    if valid.shape != curves.shape[:-1]:
+        raise InputError(f"`valid` must have shape {curves.shape[:-1]}; got {valid.shape}.")
+    if curves.shape[0] != len(rig):
+        raise InputError(f"`curves` has {curves.shape[0]} views but the rig has {len(rig)}"
+                         " cameras; give one 2D backbone series per camera, in rig order.")
+    if curves.shape[0] < 2:
+        raise InputError("3D reconstruction needs at least two views; got one.")
+    return _reconstruct(rig, curves, valid, params)
+
+
+@eqx.filter_jit
+def _reconstruct(rig, curves, valid, params):
+    x = jnp.where(valid[..., None], curves, 0.0)
+    x = jnp.moveaxis(rig.undistort_points(jnp.moveaxis(x, 0, -2)), -2, 0)  # (V, T, N, 2)
+    P = rig.P
+    return jax.vmap(lambda c, ok: _reconstruct_frame(P, c, ok, params),
+                    in_axes=(1, 1))(x, valid)
