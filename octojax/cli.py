@@ -1,6 +1,8 @@
 """The ``octojax`` command line.
 
-``octojax demo``                      the built-in demo on a synthetic scene
+``octojax demo``                      render a synthetic recording, track it, print its accuracy
+``octojax track CONFIG --out DIR``    3D backbones of a recording described by a TOML config
+``octojax evaluate DIR --truth FILE`` accuracy of a result against a ground truth (.npz)
 ``octojax synth OUTDIR``              render a synthetic recording with ground truth
 ``octojax calibrate checkerboard``    a rig from checkerboard images (one image list per camera)
 ``octojax calibrate object``          cameras from a calibration object's 3D points and 2D marks
@@ -59,25 +61,105 @@ def _print_table(rows: list[tuple], header: tuple) -> None:
             print("  ".join("-" * w for w in widths))
 
 
-def cmd_demo(args) -> int:
-    from octojax.demo import run_geometry_demo
+class _Progress:
+    """Per-stage progress on stderr: ``[2D backbones] 1/2``."""
 
-    log.info("geometry demo: synthetic 2-camera rig, calibration frame and a reaching arm")
-    res = run_geometry_demo(args.out, seed=args.seed)
-    print("\nCalibration from the marked calibration frame (DLT + Levenberg–Marquardt):")
+    def __init__(self):
+        self.t0 = None
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        import time
+
+        if done == 0:
+            self.t0 = time.perf_counter()
+        bar = "#" * int(20 * done / max(total, 1))
+        end = "\n" if done >= total else ""
+        took = f" {time.perf_counter() - self.t0:.1f} s" if done >= total else ""
+        print(f"\r[{stage}] {bar:<20} {done}/{total}{took}", end=end, file=sys.stderr,
+              flush=True)
+
+
+def _print_evaluation(report: dict, names) -> None:
+    b3, tip, base, length = (report[k] for k in ("backbone3d", "tip", "base", "length"))
+    print(f"\n3D backbone accuracy over {report['frames']} frames (world units = mm):")
     _print_table(
-        [(res.names[v], f"{res.calibration_rms_px[v]:.3f}", f"{res.focal_error_percent[v]:.3f}",
-          f"{res.centre_error_mm[v]:.2f}") for v in range(len(res.calibration_rms_px))],
-        ("camera", "RMS reprojection (px)", "focal error (%)", "centre error (mm)"),
-    )
-    print("\n3D backbone error over 20 frames x 100 points (mm):")
-    _print_table(
-        [("fitted cameras", *(f"{res.backbone_error_mm[k]:.3f}" for k in ("median", "p95", "max"))),
-         ("true cameras", *(f"{res.backbone_error_true_cameras_mm[k]:.3f}"
-                            for k in ("median", "p95", "max")))],
-        ("triangulated with", "median", "p95", "max"),
-    )
-    print("\nwrote:\n  " + "\n  ".join(res.files))
+        [("backbone, median", f"{b3['median']:.2f}", f"{b3['median_percent']:.2f}"),
+         ("backbone, 95th percentile", f"{b3['p95']:.2f}", f"{b3['p95_percent']:.2f}"),
+         ("tip, median", f"{tip['median']:.2f}", f"{tip['median_percent']:.2f}"),
+         ("base, median", f"{base['median']:.2f}", f"{base['median_percent']:.2f}"),
+         ("length error, median", f"{length['median']:.2f}", f"{length['median_percent']:.2f}")],
+        ("error", "mm", "% of arm length"))
+    print(f"\nvalid frames {100 * report['valid_frames']:.1f} %, valid points "
+          f"{100 * report['valid_points']:.1f} %")
+    if "backbone2d" in report:
+        rows = [(names[v] if v < len(names) else f"view {v}", f"{e['median']:.2f}",
+                 f"{e['p95']:.2f}", f"{report['iou'][v]:.3f}" if "iou" in report else "-")
+                for v, e in enumerate(report["backbone2d"])]
+        print()
+        _print_table(rows, ("view", "2D median (px)", "2D p95 (px)", "silhouette IoU"))
+
+
+def _print_timings(timings: dict) -> None:
+    rows = [(k, f"{timings['wall_s'][k]:.2f}", f"{timings['compile_s'].get(k, 0.0):.2f}",
+             f"{timings['warm_s'][k]:.2f}") for k in timings["wall_s"]]
+    print()
+    _print_table(rows, ("stage", "wall (s)", "compiling (s)", "warm (s)"))
+
+
+def cmd_demo(args) -> int:
+    from octojax.demo import run_demo
+
+    log.info("demo: rendering a synthetic %s (%s) recording, 2 views x %d frames, seed %d",
+             args.preset, args.difficulty, args.frames, args.seed)
+    report = run_demo(args.out, args.preset, args.difficulty, args.seed, args.frames,
+                      progress=_Progress())
+    print("silhouettes: the renderer's masks (SWA segmentation is not built yet)")
+    _print_evaluation(report, ("cam0", "cam1"))
+    _print_timings(report["timings"])
+    print("\nwrote:\n  " + "\n  ".join(report["files"]))
+    return 0
+
+
+def cmd_track(args) -> int:
+    from octojax.io.config import load_config
+    from octojax.io.results import write_result
+    from octojax.pipeline import run
+
+    config = load_config(args.config)
+    result = run(config, _Progress())
+    files = write_result(result, args.out, config.to_dict())
+    n = len(result.frame)
+    print(f"3D backbones in {int(result.valid_frames.sum())}/{n} frames")
+    bad = [(int(result.frame[t]), "; ".join(result.reasons[t])) for t in range(n)
+           if not result.valid_frames[t]]
+    for frame, why in bad[:10]:
+        print(f"  frame {frame}: {why}")
+    if len(bad) > 10:
+        print(f"  … {len(bad) - 10} more in run.json")
+    _print_timings(result.timings)
+    print("\nwrote:\n  " + "\n  ".join(str(p) for p in files.values()))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import json
+
+    from octojax.io import read_npz
+    from octojax.io.results import read_result
+    from octojax.metrics import evaluate
+
+    result = read_result(args.result)
+    truth = read_npz(args.truth, required=("backbone3d",))
+    try:
+        report = evaluate(result, truth)
+    except ValueError as e:
+        raise InputError(f"{args.truth}: {e}") from None
+    run_json = args.result / "run.json"
+    names = json.loads(run_json.read_text()).get("cameras", []) if run_json.is_file() else []
+    _print_evaluation(report, names)
+    path = args.result / "evaluation.json"
+    path.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"\nwrote {path}")
     return 0
 
 
@@ -160,10 +242,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="run the built-in demo on a synthetic scene")
+    d = sub.add_parser("demo", help="render a synthetic recording, track it, print accuracy")
     d.add_argument("--out", type=Path, default=Path("octojax-demo"), help="output folder")
+    d.add_argument("--preset", choices=("reach", "curl", "swing"), default="reach",
+                   help="movement model (default reach)")
+    d.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
+    d.add_argument("--frames", type=int, default=20, help="frames (default 20)")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demo)
+
+    tr = sub.add_parser("track", help="3D backbones of a recording described by a config")
+    tr.add_argument("config", type=Path, help="the run's TOML config")
+    tr.add_argument("--out", type=Path, required=True, help="output folder")
+    tr.set_defaults(func=cmd_track)
+
+    ev = sub.add_parser("evaluate", help="accuracy of a result folder against a ground truth")
+    ev.add_argument("result", type=Path, help="an `octojax track --out` folder")
+    ev.add_argument("--truth", type=Path, required=True,
+                    help="truth .npz (backbone3d, optionally backbone2d and masks), as"
+                         " `octojax synth` writes")
+    ev.set_defaults(func=cmd_evaluate)
 
     sy = sub.add_parser("synth", help="render a synthetic recording with ground truth")
     sy.add_argument("outdir", type=Path, help="output folder")
@@ -221,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    _setup(args.verbose, x64=args.command in ("calibrate", "demo"))
+    _setup(args.verbose, x64=args.command == "calibrate")
     try:
         return args.func(args)
     except InputError as e:

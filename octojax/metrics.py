@@ -53,3 +53,83 @@ def curve_errors(curve, truth) -> dict[str, float]:
         "coverage": float((s[-1] - s[0]) / length),
         "ordered": bool(s[-1] > s[0]),
     }
+
+
+def _pooled(d) -> dict[str, float]:
+    d = np.asarray(d, float)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return {"median": float("nan"), "p95": float("nan")}
+    return {"median": float(np.median(d)), "p95": float(np.percentile(d, 95))}
+
+
+def mask_iou(masks, truth) -> np.ndarray:
+    """Intersection over union per frame of two (..., H, W) bool stacks → (...)."""
+    masks, truth = np.asarray(masks, bool), np.asarray(truth, bool)
+    inter = np.sum(masks & truth, axis=(-2, -1))
+    union = np.sum(masks | truth, axis=(-2, -1))
+    return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+
+
+def evaluate(result: dict, truth: dict) -> dict:
+    """Accuracy of a run (arrays as :func:`octojax.io.results.read_result` gives) against a
+    truth (as ``octojax synth`` writes: backbone3d (T', n, 3), backbone2d (V, T', n, 2), masks
+    (V, T', H, W); frames matched by the result's ``frame`` indices).
+
+    Returns a dict: ``backbone3d`` (median, p95 of point distances in world units and as % of
+    the true length, pooled over valid points), ``tip`` / ``base`` (median over frames of the
+    end-point distances, world units and %), ``length`` (median |length error|, and %),
+    ``valid_frames`` / ``valid_points`` (fractions), ``backbone2d`` (per view: median, p95 px),
+    ``iou`` (per view: mean silhouette IoU).
+    """
+    frames = np.asarray(result["frame"], int)
+    t3 = np.asarray(truth["backbone3d"], float)
+    if frames.max() >= len(t3):
+        raise ValueError(f"the result has frame {frames.max()} but the truth only {len(t3)}"
+                         " frames.")
+    t3 = t3[frames]
+    P, ok = np.asarray(result["points3d"], float), np.asarray(result["valid3d"], bool)
+    T = len(frames)
+    dists, rel, tips, bases, lengths = [], [], [], [], []
+    for f in range(T):
+        L = float(np.sum(np.linalg.norm(np.diff(t3[f], axis=0), axis=-1)))
+        if not ok[f].any():
+            continue
+        d = curve_distances(P[f][ok[f]], t3[f])
+        dists.append(d)
+        rel.append(d / L * 100)
+        c = P[f]
+        tips.append((np.linalg.norm(c[-1] - t3[f][-1]), L))
+        bases.append((np.linalg.norm(c[0] - t3[f][0]), L))
+        est = float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=-1)))
+        lengths.append((abs(est - L), L))
+
+    def ends(pairs):
+        if not pairs:
+            return {"median": float("nan"), "median_percent": float("nan")}
+        a = np.asarray(pairs)
+        return {"median": float(np.median(a[:, 0])),
+                "median_percent": float(np.median(a[:, 0] / a[:, 1] * 100))}
+
+    pooled = _pooled(np.concatenate(dists) if dists else [])
+    pooled_rel = _pooled(np.concatenate(rel) if rel else [])
+    out = {
+        "backbone3d": {"median": pooled["median"], "p95": pooled["p95"],
+                       "median_percent": pooled_rel["median"], "p95_percent": pooled_rel["p95"]},
+        "tip": ends(tips), "base": ends(bases), "length": ends(lengths),
+        "valid_frames": float(np.mean(np.any(ok, axis=1))), "valid_points": float(np.mean(ok)),
+        "frames": T,
+    }
+    if "backbone2d" in truth and "points2d" in result:
+        t2 = np.asarray(truth["backbone2d"], float)[:, frames]
+        p2, ok2 = np.asarray(result["points2d"], float), np.asarray(result["valid2d"], bool)
+        out["backbone2d"] = []
+        for v in range(p2.shape[0]):
+            d = [curve_distances(p2[v, f][ok2[v, f]], t2[v, f]) for f in range(T)
+                 if ok2[v, f].any()]
+            out["backbone2d"].append(_pooled(np.concatenate(d) if d else []))
+    if "masks" in truth and "masks" in result:
+        tm = np.asarray(truth["masks"], bool)[:, frames]
+        out["iou"] = [float(np.mean(mask_iou(result["masks"][v], tm[v])))
+                      for v in range(tm.shape[0])]
+    return out

@@ -61,14 +61,7 @@ def test_synthetic_backbones_within_bounds(scenes, preset, clutter):
     assert all(e["ordered"] for e in errors)
 
 
-SWING_BASE = ("missed target: in swing's first view the body hides part of the arm's base "
-              "cap (a ring of radius r − 1 px around the true base is 76 % visible); the "
-              "trimmed end lies up to 3.7 px from the true base (seed 3)")
-
-
-@pytest.mark.parametrize("preset", ["reach", "curl",
-                                    pytest.param("swing", marks=pytest.mark.xfail(
-                                        strict=True, reason=SWING_BASE))])
+@pytest.mark.parametrize("preset", ["reach", "curl", "swing"])
 @pytest.mark.parametrize("clutter", [False, True])
 def test_synthetic_base_within_3px(scenes, preset, clutter):
     curves, truths = run(*scenes[preset], clutter)

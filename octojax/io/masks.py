@@ -1,0 +1,55 @@
+"""Silhouettes made by another tool: a folder of mask images or an ``.npz`` per view."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from octojax.errors import InputError
+from octojax.io.arrays import read_npz
+from octojax.io.images import expand_image_list
+
+
+def read_masks(path: str | Path, frames: tuple[int, int] | None = None) -> np.ndarray:
+    """One view's silhouettes → (T, H, W) bool.
+
+    ``path``: a folder of images (one per frame, sorted by name; nonzero = inside), or an
+    ``.npz`` holding ``masks`` (T, H, W) (or a single array). ``frames``: [start, stop) of
+    the video frames to keep, counted like the video's.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: mask folder or file not found.")
+    if path.is_dir():
+        files = expand_image_list(path)
+        if frames is not None:
+            if frames[1] > len(files):
+                raise InputError(f"{path}: {len(files)} mask images, but the frame range"
+                                 f" [{frames[0]}, {frames[1]}) needs {frames[1]}.")
+            files = files[frames[0]:frames[1]]
+        out = []
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise InputError(f"{f}: not a readable mask image.")
+            out.append(img > 0)
+        return np.stack(out)
+    if path.suffix.lower() != ".npz":
+        raise InputError(f"{path}: masks must be a folder of images or an .npz file.")
+    arrays = read_npz(path)
+    if "masks" in arrays:
+        m = arrays["masks"]
+    elif len(arrays) == 1:
+        m = next(iter(arrays.values()))
+    else:
+        raise InputError(f"{path}: holds {sorted(arrays)}; name the silhouettes `masks`.")
+    if m.ndim != 3:
+        raise InputError(f"{path}: masks must have shape (T, H, W); got {m.shape}.")
+    if frames is not None:
+        if frames[1] > len(m):
+            raise InputError(f"{path}: {len(m)} mask frames, but the frame range"
+                             f" [{frames[0]}, {frames[1]}) needs {frames[1]}.")
+        m = m[frames[0]:frames[1]]
+    return m.astype(bool)
