@@ -53,26 +53,3 @@ def test_user_errors_are_one_clear_message(tmp_path, capsys):
                "--out", str(tmp_path / "c.toml")])
     assert rc == 2
     assert "no images match" in capsys.readouterr().err
-
-
-def test_demo_accuracy():
-    import tempfile
-
-    from octojax.demo import run_geometry_demo
-
-    with tempfile.TemporaryDirectory() as d:
-        res = run_geometry_demo(d, seed=1)
-    # 0.3 px noise: calibrated cameras triangulate nearly as well as the true ones.
-    assert res.backbone_error_mm["median"] < 1.2 * res.backbone_error_true_cameras_mm["median"]
-    assert res.backbone_error_mm["median"] < 1.0
-    assert np.all(res.calibration_rms_px < 0.5)
-
-
-def test_demo_runs(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
-    printed = capsys.readouterr().out
-    assert "3D backbone error" in printed and "left" in printed
-    rig = read_calibration(tmp_path / "calibration.toml")
-    assert rig.names == ("left", "right")
-    table = np.loadtxt(tmp_path / "backbones_3d.csv", delimiter=",", skiprows=1)
-    assert table.shape == (2000, 5) and np.all(np.isfinite(table))

@@ -1,0 +1,131 @@
+"""The whole pipeline as a user runs it: `octojax demo`, `track`, `evaluate`, and the
+mistakes a user makes in a config."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import tomlkit
+
+from octojax.cli import main
+from octojax.errors import InputError
+from octojax.io import read_npz, write_npz
+from octojax.io.config import load_config
+from octojax.pipeline import load_recording, load_silhouettes, run
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """`octojax demo` on a short recording (reach, medium, 2 views × 4 frames, 640×480)."""
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--out", str(out), "--frames", "4"]) == 0
+    return out
+
+
+def test_demo_accuracy_and_files(demo):
+    report = json.loads((demo / "result" / "evaluation.json").read_text())
+    # issue 7's targets (here on 4 frames; the README gives the 20-frame figures)
+    assert report["backbone3d"]["median_percent"] <= 1.0
+    assert report["backbone3d"]["p95_percent"] <= 3.0
+    assert report["tip"]["median_percent"] <= 3.0
+    assert report["valid_frames"] >= 0.95
+    b3 = read_npz(demo / "result" / "backbone3d.npz")
+    assert b3["points"].shape == (4, 100, 3) and b3["valid"].shape == (4, 100)
+    assert b3["reprojection_error"].shape == (4, 100) and b3["time"].shape == (4,)
+    b2 = read_npz(demo / "result" / "backbone2d.npz")
+    assert b2["points"].shape == (2, 4, 100, 2) and b2["valid"].shape == (2, 4, 100)
+    assert read_npz(demo / "result" / "silhouettes.npz")["masks"].shape == (2, 4, 480, 640)
+    table = np.genfromtxt(demo / "result" / "backbone3d.csv", delimiter=",", names=True)
+    assert table.dtype.names == ("frame", "time", "s", "x", "y", "z", "valid", "error")
+    assert len(table) == 400 and np.all(np.diff(table["s"][:100]) > 0)
+    run_json = json.loads((demo / "result" / "run.json").read_text())
+    assert set(run_json["timings"]["compile_s"]) >= {"skeletal_points", "backbones_3d"}
+    assert run_json["versions"]["jax"] and len(run_json["frames"]) == 4
+    assert run_json["config"]["videos"][0].endswith("cam0.avi")
+
+
+def test_track_and_evaluate_commands(demo, tmp_path, capsys):
+    cfg = demo / "scene" / "config.toml"
+    assert main(["track", str(cfg), "--out", str(tmp_path / "r")]) == 0
+    assert "3D backbones in 4/4 frames" in capsys.readouterr().out
+    assert main(["evaluate", str(tmp_path / "r"), "--truth",
+                 str(demo / "scene" / "truth.npz")]) == 0
+    printed = capsys.readouterr().out
+    assert "backbone, median" in printed and "silhouette IoU" in printed
+    same = json.loads((tmp_path / "r" / "evaluation.json").read_text())
+    first = json.loads((demo / "result" / "evaluation.json").read_text())
+    assert same["backbone3d"]["median"] == pytest.approx(first["backbone3d"]["median"])
+
+
+def _edit(demo, tmp_path, change):
+    """A copy of the demo's scene folder with its config changed by ``change(doc)``."""
+    scene = tmp_path / "scene"
+    shutil.copytree(demo / "scene", scene)
+    doc = tomlkit.parse((scene / "config.toml").read_text())
+    change(doc, scene)
+    (scene / "config.toml").write_text(tomlkit.dumps(doc))
+    return scene / "config.toml"
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d, s: d["recording"].__setitem__("fsp", 3), "unknown key"),
+    (lambda d, s: d["recording"]["videos"].append("cam2.avi"), "annotation"),
+    (lambda d, s: d["backbone"] if False else d.add("backbone", {"th_dist": "3"}),
+     "backbone.th_dist must be a float"),
+    (lambda d, s: d["annotation"][0].__setitem__("clicks", [[1, 2]]), "clicks"),
+    (lambda d, s: d["recording"].__setitem__("frames", [3, 2]), "recording.frames"),
+])
+def test_config_mistakes_name_the_key(demo, tmp_path, change, message):
+    with pytest.raises(InputError, match=message):
+        load_config(_edit(demo, tmp_path, change))
+
+
+def _two_cams_three_videos(doc, scene):
+    shutil.copy(scene / "cam0.avi", scene / "cam2.avi")
+    doc["recording"]["videos"].append("cam2.avi")
+    doc["annotation"].append(doc["annotation"][0])
+    doc["segmentation"]["masks"].append("masks_cam0.npz")
+
+
+def _short_video(doc, scene):
+    from octojax.io import read_video, write_video
+
+    write_video(scene / "cam1.avi", read_video(scene / "cam1.avi")[:3], 20.0)
+    doc["recording"].remove("frames")  # read whole videos: their lengths differ
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d, s: (s / "cam1.avi").unlink(), "cam1.avi: video not found"),
+    (_two_cams_three_videos, "holds 2 cameras but the config lists 3 videos"),
+    (_short_video, "differ in length"),
+    (lambda d, s: d["recording"].__setitem__("frames", [0, 9]), "frame"),
+    (lambda d, s: d["annotation"][1].__setitem__("clicks", [[900.0, 10.0, 1]]),
+     "outside the 640×480 image"),
+    (lambda d, s: d["annotation"][0].__setitem__("clicks", [[100.0, 10.0, 7]]),
+     "outside the frames"),
+    (lambda d, s: d["annotation"][0].__setitem__(
+        "distal_polygon", [[1.0, 1.0], [30.0, 1.0], [30.0, 30.0]]), "does not overlap"),
+    (lambda d, s: d.remove("segmentation"), "SWA segmentation"),
+])
+def test_user_mistakes_stop_with_one_message(demo, tmp_path, change, message, capsys):
+    cfg = _edit(demo, tmp_path, change)
+    assert main(["track", str(cfg), "--out", str(tmp_path / "out")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_empty_silhouette_is_flagged_and_the_run_goes_on(demo, tmp_path):
+    def empty_frame(doc, scene):
+        m = read_npz(scene / "masks_cam1.npz")["masks"]
+        m[2] = False
+        write_npz(scene / "masks_cam1.npz", masks=m)
+
+    config = load_config(_edit(demo, tmp_path, empty_frame))
+    result = run(config)
+    assert not result.valid_frames[2] and result.valid_frames[[0, 1, 3]].all()
+    assert "cam1: empty" in result.reasons[2] and "3d: too_few_views" in result.reasons[2]
+    assert np.all(np.isnan(result.points3d[2]))
+    assert np.isfinite(result.points3d[[0, 1, 3]]).all()
+    recording = load_recording(config)
+    assert load_silhouettes(config, recording).shape == recording.videos.shape
