@@ -20,3 +20,12 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.fail(f"real test data not found at {SHARED_DATA}; put ../shared beside the clone")
     return SHARED_DATA
+
+
+@pytest.fixture(autouse=True)
+def _strict_numerics():
+    """The CLI sets JAX's precision for its command (float32 for tracking); tests that run it
+    in-process must not change it for the tests after them."""
+    yield
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_numpy_rank_promotion", "raise")

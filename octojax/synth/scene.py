@@ -103,12 +103,15 @@ def make_rig(
 ) -> Rig:
     """V cameras on an arc around ``target`` (3,), ``baseline_deg`` apart, framing a sphere
     of radius ``extent`` mm in about 80 % of the image height; alternately slightly (12°) and
-    well (45°) above the workspace.
+    more (30°) above the workspace.
 
     The two heights matter for the 3D reconstruction: with every camera at one height the
     baseline is horizontal and parallel to the arm's resting direction, so the arm lies along
-    epipolar lines over about half its length in the ``reach`` and ``curl`` presets (matching
-    is ill-conditioned there); with alternating heights about 5–10 % of it does."""
+    epipolar lines (within 10°) over about half its length in the ``reach`` and ``curl``
+    presets, where matching is ill-conditioned; with 12°/30° it is 6–10 % (``swing``: 20 %).
+    A steeper second view (45°) sees the curled tip overlap itself, and the silhouette's
+    ridge then leaves the projected centreline (``curl``: 92 % of skeletal points within
+    1.5 px instead of 95 %)."""
     if views < 2:
         raise InputError(f"`views` must be at least 2; got {views}.")
     if not 60.0 <= baseline_deg <= 100.0:
@@ -120,7 +123,7 @@ def make_rig(
         az = np.deg2rad((v - (views - 1) / 2) * baseline_deg + rng.uniform(-3, 3))
         f = 0.9 * W * (1 + rng.uniform(-0.05, 0.05))
         dist = f * extent / (0.4 * H)
-        elev = np.deg2rad((12.0 if v % 2 == 0 else 45.0) + rng.uniform(-3, 3))
+        elev = np.deg2rad((12.0 if v % 2 == 0 else 30.0) + rng.uniform(-3, 3))
         centre = np.asarray(target) + dist * np.array(
             [np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
         R, t = look_at(centre, target)
