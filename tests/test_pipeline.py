@@ -4,6 +4,7 @@ mistakes a user makes in a config."""
 import json
 import shutil
 
+import jax
 import numpy as np
 import pytest
 import tomlkit
@@ -122,7 +123,8 @@ def test_an_empty_silhouette_is_flagged_and_the_run_goes_on(demo, tmp_path):
         write_npz(scene / "masks_cam1.npz", masks=m)
 
     config = load_config(_edit(demo, tmp_path, empty_frame))
-    result = run(config)
+    with jax.enable_x64(False):  # as the CLI runs it: the demo's compiled kernels serve
+        result = run(config)
     assert not result.valid_frames[2] and result.valid_frames[[0, 1, 3]].all()
     assert "cam1: empty" in result.reasons[2] and "3d: too_few_views" in result.reasons[2]
     assert np.all(np.isnan(result.points3d[2]))

@@ -102,15 +102,14 @@ def test_lens_distortion_and_three_views():
     # ignoring the distortion would cost accuracy: the undistortion step matters
     plain = reconstruct(type(rig)(rig.cameras.__class__(
         rig.cameras.focal, rig.cameras.principal, rig.cameras.rotation,
-        rig.cameras.translation, rig.cameras.skew)), x[:, :1], valid[:, :1])
-    assert np.median(_relative_errors(plain, m.backbone[:1])) > 3 * np.median(err[0])
+        rig.cameras.translation, rig.cameras.skew)), x, valid)
+    assert np.median(_relative_errors(plain, m.backbone)[0]) > 3 * np.median(err[0])
 
 
 def test_differentiable_with_respect_to_the_cameras():
-    m, rig, x = _setup("curl", frames=2)
-    x = x[:, :1]
+    m, rig, x = _setup("curl")  # the shapes of the first test: its forward pass is compiled
     valid = np.ones(x.shape[:-1], bool)
-    truth = jnp.asarray(m.backbone[:1])
+    truth = jnp.asarray(m.backbone)
 
     def loss(translation):
         cams = rig.cameras
@@ -121,7 +120,6 @@ def test_differentiable_with_respect_to_the_cameras():
 
     t0 = rig.cameras.translation
     g = jax.jit(jax.grad(loss))(t0)
-    loss = jax.jit(loss)
     assert np.all(np.isfinite(np.asarray(g)))
     # the gradient agrees with a central difference along one coordinate
     e = jnp.zeros_like(t0).at[1, 0].set(1e-3)

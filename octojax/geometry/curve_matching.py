@@ -76,7 +76,7 @@ def _crossings(lines, curve2, valid2, max_candidates: int, end_extension: float,
     jf = j.astype(d.dtype)[None, :]
     # crossings first, nearest to where the even-sampling prior expects them
     prior = (rate * jnp.arange(d.shape[0], dtype=d.dtype) + first)[:, None]
-    key = jnp.where(cross, jnp.abs(jf + t - prior), jnp.inf)
+    key = jnp.where(cross, jnp.abs(jf + lax.stop_gradient(t) - prior), jnp.inf)
     _, idx = lax.top_k(-key, max_candidates)
     take = lambda a: jnp.take_along_axis(jnp.broadcast_to(a, d0.shape), idx, axis=1)  # noqa: E731
     return take(jf + t), take(cross), jnp.clip(take(sine), 0.0, 1.0)
@@ -245,12 +245,13 @@ def match_curves(
     u, ok, sine = _crossings(lines, c2, valid2, min(max_candidates, M - 1), end_extension, rate)
     ok = ok & valid1[:, None]
     first2 = jnp.argmax(valid2).astype(c1.dtype)
-    slot, used = _monotone_path(u, ok, rate, first2, backtrack_tol, prior_weight, skip_cost,
-                                max_skip)
+    # the choice is discrete: no gradient flows through it (only through the chosen crossings)
+    slot, used = _monotone_path(lax.stop_gradient(u), ok, rate, first2, backtrack_tol,
+                                prior_weight, skip_cost, max_skip)
     pick = lambda a: jnp.take_along_axis(a, slot[:, None], axis=1)[:, 0]  # noqa: E731
     u_i, ok_i, sin_i = pick(u), pick(ok) & used, pick(sine)
     reliable = ok_i & (sin_i >= jnp.sin(jnp.deg2rad(min_angle)))
-    crossed = reliable & ~_outliers(u_i, reliable, rate, window)
+    crossed = reliable & ~_outliers(lax.stop_gradient(u_i), reliable, rate, window)
     # Ends: both curves run from the base to the tip, so when an end of curve 1 has no
     # reliable crossing (its stretch runs along the epipolar lines) but the matching end of
     # curve 2 lies within ``end_extension`` of its epipolar line, the two ends correspond.

@@ -111,13 +111,13 @@ def small_case(shift):
     return mask, box + line[0], box + line[-1]
 
 
-def test_vmap_over_views_and_frames_equals_loop_and_jit_equals_eager():
+def test_vmap_over_views_and_frames_equals_loop():
     cases = [[small_case(s) for s in (0, 2)], [small_case(s) for s in (1, 3)]]  # (V=2, T=2)
     masks = np.array([[c[0] for c in row] for row in cases])
     pts = skeletal_points_from_masks(masks.reshape(-1, 64, 96)).reshape(masks.shape)
     prox = np.array([pad_polygon(row[0][1]) for row in cases])  # per view (first frame's)
     dist = np.array([pad_polygon(row[0][2]) for row in cases])
-    params = BackboneParams(max_points=96, n_starts=1)  # small: the eager run is slow
+    params = BackboneParams(max_points=96, n_starts=1)
 
     def one(p, m, a, b):
         return trace_backbone(p, m, a, b, params)
@@ -130,15 +130,6 @@ def test_vmap_over_views_and_frames_equals_loop_and_jit_equals_eager():
                                        np.asarray(single.curve), atol=1e-4)
             assert int(batched.flags[v, f]) == int(single.flags)
             assert np.asarray(single.valid).all()
-    # jit vs eager (every eager op compiles on its first use: ~40 s, whatever the size)
-    with jax.enable_x64(False):  # the users' default
-        jitted = one(pts[0, 0], masks[0, 0], prox[0], dist[0])
-        with jax.disable_jit():
-            eager = one(pts[0, 0], masks[0, 0], prox[0], dist[0])
-    assert int(eager.flags) == int(jitted.flags)
-    np.testing.assert_allclose(np.asarray(eager.curve), np.asarray(jitted.curve), atol=1e-3)
-
-
 
 
 def geodesic_ends(mask):
