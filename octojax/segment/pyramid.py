@@ -1,0 +1,130 @@
+"""The SWA segment pyramid of a video volume (paper §3.1) and silhouettes from clicks.
+
+:func:`build_pyramid` coarsens the finest graph level after level (host loop, each level's
+work jitted on arrays padded to powers of two) until the graph stops shrinking. Per level it
+keeps the interpolation P (as padded rows), the plain Galerkin graph (volumes, features,
+couplings, internal couplings) and the saliency Γ of every aggregate.
+
+Labels are hard and top-down *(a departure: the method's memberships are the products
+``P0 P1 … P(s−1)``, sharpened between levels; we assign every node to its strongest parent,
+level by level, which is that product with sharpening at d1 = 0.5 and keeps memory at one
+integer per voxel)*. Level 0's labels are the voxels themselves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from octojax.errors import InputError
+from octojax.segment.coarsen import (
+    Interpolation,
+    count_coarse_edges,
+    galerkin,
+    interpolation,
+    row_capacity,
+    saliency,
+    select_seeds,
+)
+from octojax.segment.graph import Graph, voxel_graph
+
+
+@dataclass(frozen=True)
+class SWAParams:
+    """alpha : intensity coupling exp(−alpha |ΔI|) on the finest graph (≈ 10);
+    beta : the seed rule's strength (≈ 0.2); alpha_intensity : re-weighting of coarse
+    couplings by mean-intensity difference (≈ 20); sparsify : drop weak interpolation
+    weights; min_shrink : stop when a level keeps more than this share of the nodes;
+    max_levels : at most this many levels above the voxels."""
+
+    alpha: float = 10.0
+    beta: float = 0.2
+    alpha_intensity: float = 20.0
+    sparsify: bool = True
+    min_shrink: float = 0.9
+    max_levels: int = 30
+
+
+@dataclass
+class Level:
+    """One level s ≥ 1: the interpolation from level s − 1, the plain coarse graph, its real
+    node count and each aggregate's saliency Γ (padded entries +inf); ``coarsened`` is the
+    graph of level s − 1 the seeds were chosen on (kept when asked, for checks)."""
+
+    P: Interpolation
+    graph: Graph
+    n: int
+    gamma: np.ndarray
+    coarsened: Graph | None = None
+
+
+@dataclass
+class Pyramid:
+    shape: tuple[int, int, int]
+    levels: list[Level] = field(default_factory=list)
+
+    @property
+    def n_levels(self) -> int:
+        """Levels above the voxels."""
+        return len(self.levels)
+
+
+def _bucket(n: int) -> int:
+    return 1 << max(int(np.ceil(np.log2(max(n, 1)))), 3)
+
+
+def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = False,
+                  progress=None) -> Pyramid:
+    """The SWA pyramid of a (T, H, W) volume of intensities in [0, 1]."""
+    params = SWAParams() if params is None else params
+    volume = jnp.asarray(volume)
+    if volume.ndim != 3:
+        raise InputError(f"`volume` must have shape (T, H, W); got {volume.shape}.")
+    g = voxel_graph(volume, params.alpha)
+    n = g.n_nodes
+    pyr = Pyramid(tuple(volume.shape))
+    for s in range(1, params.max_levels + 1):
+        seeds = select_seeds(g, params.beta)
+        nc = int(jnp.sum(seeds))
+        if nc <= 1 or nc > params.min_shrink * n:
+            break
+        m = _bucket(row_capacity(g, seeds))
+        P = interpolation(g, seeds, m, params.sparsify)
+        Nc = _bucket(nc)
+        ne = int(count_coarse_edges(g, P, Nc))
+        plain, reweighted = galerkin(g, P, Nc, _bucket(ne), params.alpha_intensity)
+        pyr.levels.append(Level(P, plain, nc, np.asarray(saliency(plain)),
+                                g if keep_graphs else None))
+        if progress is not None:
+            progress("SWA levels", s, params.max_levels)
+        g, n = reweighted, nc
+    return pyr
+
+
+def labels(pyramid: Pyramid, level: int) -> np.ndarray:
+    """Hard labels (T, H, W) int32 of every voxel at ``level`` (0: the voxel index)."""
+    if not 0 <= level <= pyramid.n_levels:
+        raise InputError(f"`level` must be in [0, {pyramid.n_levels}]; got {level}.")
+    T, H, W = pyramid.shape
+    lab = jnp.arange(T * H * W, dtype=jnp.int32)
+    for lv in pyramid.levels[:level]:
+        parent = jnp.take_along_axis(lv.P.cols, jnp.argmax(lv.P.vals, axis=1)[:, None],
+                                     axis=1)[:, 0]
+        lab = parent[lab]
+    return np.asarray(lab).reshape(T, H, W)
+
+
+def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
+    """The union of the segments at ``level`` that contain the clicks (K, 3) = (x, y, frame):
+    a (T, H, W) bool array (the user's first action, §3.1)."""
+    T, H, W = pyramid.shape
+    clicks = np.asarray(clicks, float).reshape(-1, 3)
+    if len(clicks) == 0:
+        raise InputError("`clicks` is empty; click at least one point inside the arm.")
+    xi, yi, fi = (np.round(clicks[:, k]).astype(int) for k in range(3))
+    if np.any((xi < 0) | (xi >= W) | (yi < 0) | (yi >= H) | (fi < 0) | (fi >= T)):
+        raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {clicks.tolist()}.")
+    lab = labels(pyramid, level)
+    return np.isin(lab, np.unique(lab[fi, yi, xi]))

@@ -1,0 +1,126 @@
+"""SWA (paper §3.1): the β rule, interpolation, Galerkin coarse graphs, saliency, labels, and
+silhouettes from a click — on a small space-time volume with a moving bright block."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from octojax.errors import InputError
+from octojax.segment import (
+    SWAParams,
+    build_pyramid,
+    dense_weights,
+    labels,
+    saliency,
+    silhouettes,
+    voxel_graph,
+)
+
+
+def _volume():
+    rng = np.random.default_rng(0)
+    vol = np.full((3, 16, 20), 0.3)
+    for t in range(3):
+        vol[t, 4:12, 3 + 2 * t:10 + 2 * t] = 0.8  # a block moving right
+    return vol + rng.normal(scale=0.02, size=vol.shape), vol > 0.55
+
+
+@pytest.fixture(scope="module")
+def pyramid():
+    vol, truth = _volume()
+    return build_pyramid(vol, keep_graphs=True), vol, truth
+
+
+def _dense_P(level):
+    P = np.zeros((level.P.cols.shape[0], level.graph.n_nodes))
+    np.add.at(P, (np.repeat(np.arange(P.shape[0]), level.P.cols.shape[1]),
+                  np.asarray(level.P.cols).reshape(-1)), np.asarray(level.P.vals).reshape(-1))
+    return P
+
+
+def test_finest_graph():
+    vol, _ = _volume()
+    g = voxel_graph(vol, 10.0)
+    W = dense_weights(g)
+    assert np.allclose(W, W.T)
+    # 6-connectivity: interior voxels have 6 neighbours, corners 3
+    deg = (W > 0).sum(1).reshape(vol.shape)
+    assert deg[1, 5, 5] == 6 and deg[0, 0, 0] == 3
+    i, j = 5 * 20 + 5, 5 * 20 + 6  # (t=0, y=5, x=5) and x + 1
+    assert W[i, j] == pytest.approx(np.exp(-10 * abs(vol[0, 5, 5] - vol[0, 5, 6])))
+
+
+def test_beta_rule_and_interpolation_rows(pyramid):
+    pyr, _, _ = pyramid
+    beta = SWAParams().beta
+    assert pyr.n_levels >= 3
+    for lv in pyr.levels:
+        g = lv.coarsened
+        W = dense_weights(g)
+        np.fill_diagonal(W, 0.0)
+        seeds = np.asarray(lv.P.seeds)
+        valid = np.asarray(g.valid)
+        strength = W.sum(1)
+        to_c = W[:, seeds].sum(1)
+        others = valid & ~seeds
+        assert np.all(to_c[others] >= beta * strength[others] - 1e-9)
+        rows = np.asarray(lv.P.vals).sum(1)
+        assert np.allclose(rows[valid], 1.0) and np.allclose(rows[~valid], 0.0)
+        assert np.all(np.asarray(lv.P.vals) >= 0)
+
+
+def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
+    pyr, _, _ = pyramid
+    lv = pyr.levels[0]
+    P = _dense_P(lv)
+    W = dense_weights(lv.coarsened)
+    Wc = dense_weights(lv.graph)
+    assert np.allclose(Wc, P.T @ W @ P, atol=1e-10)
+    L = np.diag(W.sum(1)) - W
+    Lc = P.T @ L @ P
+    assert np.allclose(Lc, Lc.T) and np.allclose(Lc.sum(1), 0.0, atol=1e-9)
+    assert np.linalg.eigvalsh(Lc).min() > -1e-9  # positive semi-definite
+    # the coarse volumes are the fine ones through P
+    assert np.allclose(np.asarray(lv.graph.volume), P.T @ np.ones(P.shape[0]))
+
+
+def test_saliency_matches_the_finest_graph(pyramid):
+    pyr, _, _ = pyramid
+    lv = pyr.levels[0]
+    P = _dense_P(lv)
+    W = dense_weights(lv.coarsened)
+    gamma = np.asarray(saliency(lv.graph))
+    for K in (0, 7, lv.n // 2, lv.n - 1):
+        u = P[:, K]
+        direct = u @ W @ (1 - u) / (0.5 * u @ W @ u)
+        assert gamma[K] == pytest.approx(direct, rel=1e-9)
+    # for 0/1 memberships the soft cut is uᵀ L u
+    u = (np.arange(W.shape[0]) < 40).astype(float)
+    L = np.diag(W.sum(1)) - W
+    assert u @ W @ (1 - u) == pytest.approx(u @ L @ u)
+
+
+def test_labels_and_clicked_silhouette(pyramid):
+    pyr, vol, truth = pyramid
+    assert np.array_equal(labels(pyr, 0).reshape(-1), np.arange(vol.size))
+    counts = [len(np.unique(labels(pyr, s))) for s in range(pyr.n_levels + 1)]
+    assert all(a >= b for a, b in zip(counts, counts[1:], strict=False))
+    # one click inside the block, at some level, gives the moving block in every frame
+    best = max(((silhouettes(pyr, s, [[6, 8, 0]]) & truth).sum()
+                / (silhouettes(pyr, s, [[6, 8, 0]]) | truth).sum())
+               for s in range(pyr.n_levels + 1))
+    assert best > 0.95
+    with pytest.raises(InputError, match="outside"):
+        silhouettes(pyr, 1, [[30, 1, 0]])
+    with pytest.raises(InputError, match="level"):
+        labels(pyr, pyr.n_levels + 1)
+
+
+def test_isolated_voxels_become_seeds():
+    vol = (np.indices((1, 4, 4)).sum(0) % 2).astype(float)  # a checkerboard in x, y and t:
+    # every neighbour differs, couplings exp(−1000) ≈ 0
+    g = voxel_graph(jnp.asarray(vol), 1000.0)
+    from octojax.segment import select_seeds
+
+    seeds = np.asarray(select_seeds(g))
+    assert seeds.all()
