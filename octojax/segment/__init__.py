@@ -14,7 +14,15 @@ from octojax.segment.coarsen import (
     select_seeds,
 )
 from octojax.segment.graph import FEATURES, Graph, dense_weights, voxel_graph
-from octojax.segment.pyramid import Level, Pyramid, SWAParams, build_pyramid, labels, silhouettes
+from octojax.segment.pyramid import (
+    Level,
+    Pyramid,
+    SWAParams,
+    auto_level,
+    build_pyramid,
+    labels,
+    silhouettes,
+)
 
 __all__ = [
     "FEATURES",
@@ -23,6 +31,7 @@ __all__ = [
     "Level",
     "Pyramid",
     "SWAParams",
+    "auto_level",
     "build_pyramid",
     "dense_weights",
     "galerkin",

@@ -121,57 +121,83 @@ def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpo
     return Interpolation(cols, vals, seeds, coarse_index, jnp.sum(seeds).astype(jnp.int32))
 
 
-def _products(graph: Graph, P: Interpolation):
-    """Every term of Pᵀ W P: (keys K·N_c + L, values), from the edges and the internal
-    couplings; (E + N)·m² entries."""
+_BIG = jnp.iinfo(jnp.int32).max
+
+
+def _coalesce(a, b, v, keep, size: int):
+    """Sum the values v over equal (a, b) pairs (int32, no overflow) where ``keep``: returns
+    ``size`` slots (a, b, v, valid) in (a, b) order, and the number of distinct pairs."""
+    a = jnp.where(keep, a, _BIG)
+    b = jnp.where(keep, b, _BIG)
+    order = jnp.lexsort((b, a))
+    a, b, v, keep = a[order], b[order], v[order], keep[order]
+    new = jnp.concatenate([jnp.ones((1,), bool), (a[1:] != a[:-1]) | (b[1:] != b[:-1])])
+    seg = jnp.where(keep, jnp.cumsum(new) - 1, size)  # dropped entries → an overflow slot
+    seg = jnp.minimum(seg, size)
+    vs = jax.ops.segment_sum(jnp.where(keep, v, 0.0), seg, size + 1)[:size]
+    out_a = jnp.zeros((size + 1,), jnp.int32).at[seg].set(a)[:size]
+    out_b = jnp.zeros((size + 1,), jnp.int32).at[seg].set(b)[:size]
+    count = jnp.sum(new & keep)
+    valid = jnp.arange(size) < count
+    return out_a, out_b, jnp.where(valid, vs, 0.0), valid, count
+
+
+def _wp_terms(graph: Graph, P: Interpolation):
+    """The terms of W P (N_f × N_c), W with its internal couplings on the diagonal:
+    rows i, columns L, values; (E + N)·m entries."""
+    m, N = P.cols.shape[1], graph.n_nodes
+    rows = jnp.concatenate([jnp.repeat(graph.src, m), jnp.repeat(jnp.arange(N, dtype=jnp.int32),
+                                                                   m)])
+    cols = jnp.concatenate([P.cols[graph.dst].reshape(-1), P.cols.reshape(-1)])
+    vals = jnp.concatenate([(graph.weight[:, None] * P.vals[graph.dst]).reshape(-1),
+                            (graph.internal[:, None] * P.vals).reshape(-1)])
+    return rows, cols, vals
+
+
+@jax.jit
+def count_wp(graph: Graph, P: Interpolation):
+    """Host helper: distinct (i, L) entries of W P."""
+    i, L, v = _wp_terms(graph, P)
+    return _coalesce(i, L, v, v > 0, 1)[4]
+
+
+def _ptwp_terms(graph: Graph, P: Interpolation, n_wp: int):
+    """The terms of Pᵀ (W P): (K, L, value), from W P coalesced to ``n_wp`` entries."""
+    i, L, v = _wp_terms(graph, P)
+    i, L, a, ok, _ = _coalesce(i, L, v, v > 0, n_wp)
     m = P.cols.shape[1]
-    Kc, Kv = P.cols[graph.src], P.vals[graph.src]  # (E, m)
-    Lc, Lv = P.cols[graph.dst], P.vals[graph.dst]
-    edge_v = graph.weight[:, None, None] * Kv[:, :, None] * Lv[:, None, :]
-    node_v = graph.internal[:, None, None] * P.vals[:, :, None] * P.vals[:, None, :]
-    K = jnp.concatenate([jnp.broadcast_to(Kc[:, :, None], (Kc.shape[0], m, m)),
-                         jnp.broadcast_to(P.cols[:, :, None], (P.cols.shape[0], m, m))])
-    L = jnp.concatenate([jnp.broadcast_to(Lc[:, None, :], (Lc.shape[0], m, m)),
-                         jnp.broadcast_to(P.cols[:, None, :], (P.cols.shape[0], m, m))])
-    v = jnp.concatenate([edge_v, node_v])
-    return K.reshape(-1), L.reshape(-1), v.reshape(-1)
+    K = P.cols[i].reshape(-1)
+    val = (P.vals[i] * a[:, None]).reshape(-1)
+    L = jnp.repeat(L, m)
+    ok = jnp.repeat(ok, m) & (val > 0)
+    return K, L, val, ok
 
 
-@functools.partial(jax.jit, static_argnames="n_coarse")
-def count_coarse_edges(graph: Graph, P: Interpolation, n_coarse: int):
-    """Host helper: the number of distinct off-diagonal (K, L) pairs of Pᵀ W P."""
-    K, L, v = _products(graph, P)
-    keys = jnp.where((v > 0) & (K != L), K * n_coarse + L, n_coarse * n_coarse)
-    keys = jnp.sort(keys)
-    new = jnp.concatenate([jnp.ones((1,), bool), keys[1:] != keys[:-1]])
-    return jnp.sum(new & (keys < n_coarse * n_coarse))
+@functools.partial(jax.jit, static_argnames="n_wp")
+def count_coarse_edges(graph: Graph, P: Interpolation, n_wp: int):
+    """Host helper: distinct off-diagonal (K, L) pairs of Pᵀ W P."""
+    K, L, v, ok = _ptwp_terms(graph, P, n_wp)
+    return _coalesce(K, L, v, ok & (K != L), 1)[4]
 
 
-@functools.partial(jax.jit, static_argnames=("n_coarse", "n_edges"))
-def galerkin(graph: Graph, P: Interpolation, n_coarse: int, n_edges: int,
+@functools.partial(jax.jit, static_argnames=("n_coarse", "n_wp", "n_edges"))
+def galerkin(graph: Graph, P: Interpolation, n_coarse: int, n_wp: int, n_edges: int,
              alpha_intensity: float = 20.0) -> tuple[Graph, Graph]:
     """The coarse graph (padded to ``n_coarse`` nodes, ``n_edges`` directed edges).
 
-    Couplings ``W_c = Pᵀ W P`` (off-diagonal → edges, diagonal → ``internal``), volumes
+    Couplings ``W_c = Pᵀ (W P)`` in two sparse products, each coalesced (``n_wp``: the
+    entries of W P, from :func:`count_wp`; peak memory O((E + N)·m) for rows of P with at most
+    m entries); the off-diagonal goes to edges, the diagonal to ``internal``. Volumes
     ``V_K = Σ_i P_iK V_i``, features ``Q_K = Σ_i P_iK V_i Q_i / V_K``. Returns (plain,
     reweighted): the second has its edge couplings multiplied by ``exp(−alpha_intensity
     |ΔQ_intensity|)`` (§3.1's feature re-weighting), for the next coarsening; saliency uses
     the plain one.
     """
     Nc = n_coarse
-    K, L, v = _products(graph, P)
-    diag = jax.ops.segment_sum(jnp.where(K == L, v, 0.0), jnp.where(K == L, K, 0), Nc)
-    off = (v > 0) & (K != L)
-    keys = jnp.where(off, K * Nc + L, Nc * Nc)
-    uniq, inv = jnp.unique(keys, size=n_edges + 1, fill_value=Nc * Nc, return_inverse=True)
-    inv = inv.reshape(-1)
-    wsum = jax.ops.segment_sum(jnp.where(off, v, 0.0), inv, n_edges + 1)
-    real = uniq < Nc * Nc
-    # the sentinel key sorts last; drop its slot
-    uniq, wsum, real = uniq[:n_edges], wsum[:n_edges], real[:n_edges]
-    src = jnp.where(real, uniq // Nc, 0).astype(jnp.int32)
-    dst = jnp.where(real, uniq % Nc, 0).astype(jnp.int32)
-    w = jnp.where(real, wsum, 0.0)
+    K, L, v, ok = _ptwp_terms(graph, P, n_wp)
+    on_diag = ok & (K == L)
+    diag = jax.ops.segment_sum(jnp.where(on_diag, v, 0.0), jnp.where(on_diag, K, 0), Nc)
+    src, dst, w, real, _ = _coalesce(K, L, v, ok & (K != L), n_edges)
     pv = P.vals * graph.volume[:, None]  # (N, m) P_iK V_i
     rows = P.cols.reshape(-1)
     vol = jax.ops.segment_sum(pv.reshape(-1), rows, Nc)

@@ -22,6 +22,7 @@ from octojax.errors import InputError
 from octojax.segment.coarsen import (
     Interpolation,
     count_coarse_edges,
+    count_wp,
     galerkin,
     interpolation,
     row_capacity,
@@ -93,8 +94,9 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         m = _bucket(row_capacity(g, seeds))
         P = interpolation(g, seeds, m, params.sparsify)
         Nc = _bucket(nc)
-        ne = int(count_coarse_edges(g, P, Nc))
-        plain, reweighted = galerkin(g, P, Nc, _bucket(ne), params.alpha_intensity)
+        n_wp = _bucket(int(count_wp(g, P)))
+        ne = _bucket(int(count_coarse_edges(g, P, n_wp)))
+        plain, reweighted = galerkin(g, P, Nc, n_wp, ne, params.alpha_intensity)
         pyr.levels.append(Level(P, plain, nc, np.asarray(saliency(plain)),
                                 g if keep_graphs else None))
         if progress is not None:
@@ -128,3 +130,22 @@ def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
         raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {clicks.tolist()}.")
     lab = labels(pyramid, level)
     return np.isin(lab, np.unique(lab[fi, yi, xi]))
+
+
+def auto_level(pyramid: Pyramid, clicks) -> int:
+    """``level = "auto"``: the level at which the clicked segments are most salient — the
+    lowest mean scale-normalised saliency Γ·V^(1/3) (:func:`normalized_saliency`) of the
+    segments containing the clicks. Finer levels cut the arm into pieces joined by strong
+    couplings (high Γ); coarser ones merge it with the background across its weak boundary
+    (Γ rises again). Fails when the arm's boundary is weaker than its internal texture."""
+    from octojax.segment.coarsen import normalized_saliency
+
+    clicks = np.asarray(clicks, float).reshape(-1, 3)
+    scores = []
+    for s in range(1, pyramid.n_levels + 1):
+        lab = labels(pyramid, s)
+        ids = lab[np.round(clicks[:, 2]).astype(int), np.round(clicks[:, 1]).astype(int),
+                  np.round(clicks[:, 0]).astype(int)]
+        g = np.asarray(normalized_saliency(pyramid.levels[s - 1].graph))
+        scores.append(float(np.mean(g[ids])))
+    return int(np.argmin(scores)) + 1

@@ -124,3 +124,12 @@ def test_isolated_voxels_become_seeds():
 
     seeds = np.asarray(select_seeds(g))
     assert seeds.all()
+
+
+def test_auto_level_picks_the_moving_block(pyramid):
+    from octojax.segment import auto_level
+
+    pyr, vol, truth = pyramid
+    level = auto_level(pyr, [[6, 8, 0]])
+    sil = silhouettes(pyr, level, [[6, 8, 0]])
+    assert (sil & truth).sum() / (sil | truth).sum() > 0.9
