@@ -127,10 +127,9 @@ _BIG = jnp.iinfo(jnp.int32).max
 def _coalesce(a, b, v, keep, size: int):
     """Sum the values v over equal (a, b) pairs (int32, no overflow) where ``keep``: returns
     ``size`` slots (a, b, v, valid) in (a, b) order, and the number of distinct pairs."""
-    a = jnp.where(keep, a, _BIG)
-    b = jnp.where(keep, b, _BIG)
-    order = jnp.lexsort((b, a))
-    a, b, v, keep = a[order], b[order], v[order], keep[order]
+    a = jnp.where(keep, a, _BIG).astype(jnp.int32)
+    b = jnp.where(keep, b, _BIG).astype(jnp.int32)
+    a, b, v, keep = lax.sort((a, b, v, keep), num_keys=2)  # one pass, values carried along
     new = jnp.concatenate([jnp.ones((1,), bool), (a[1:] != a[:-1]) | (b[1:] != b[:-1])])
     seg = jnp.where(keep, jnp.cumsum(new) - 1, size)  # dropped entries → an overflow slot
     seg = jnp.minimum(seg, size)
