@@ -1,9 +1,11 @@
 """2D backbones of all views → one 3D backbone per frame (paper §3.3, Yekutieli et al. 2007).
 
 Per frame: the 2D curves (distorted pixels, as traced in the videos) are undistorted with each
-camera's lens model; the reference view's curve (the view with the most valid points) is
-matched to every other view along epipolar lines (:func:`~octojax.geometry.match_curves`);
-each reference point is triangulated from every view where it matched (linear N-view DLT,
+camera's lens model; the reference view's curve (with two views: the one with more valid
+points; with more: the one the others match with the fewest bridged points) is matched to
+every other view along epipolar lines (:func:`~octojax.geometry.match_curves`);
+each reference point is triangulated from every view where it matched (linear N-view DLT;
+with three or more views, bridged matches are left out where two direct ones remain,
 :func:`~octojax.geometry.triangulate`); the 3D points are smoothed by a robust P-spline and
 resampled to ``n_points`` equally spaced in arc length, base → tip. Per point, the
 reprojection error is the RMS over views of the distance (pixels) from the point's projection
@@ -52,6 +54,9 @@ class ReconstructionParams(eqx.Module):
     robust_iterations : re-weighting passes (Cauchy weights) against mismatched points.
     min_matched : the least share of reference points that must triangulate for a valid curve.
     max_error : pixels; points reprojecting farther from a 2D backbone are marked invalid.
+    max_view_error : pixels; with three or more views, a point that projects farther than
+        this from some view's 2D backbone is triangulated again without each view in turn, and
+        the version that lies nearest to every backbone is kept.
     """
 
     n_points: int = eqx.field(default=100, static=True)
@@ -63,6 +68,7 @@ class ReconstructionParams(eqx.Module):
     robust_iterations: int = eqx.field(default=2, static=True)
     min_matched: float = 0.5
     max_error: float = 5.0
+    max_view_error: float = 2.0
 
     def __check_init__(self):
         if self.n_points < 2:
@@ -118,6 +124,15 @@ def _polyline_distance(points, curve, ok):
     d = ap - t[..., None] * ab[None]
     d2 = jnp.where(seg_ok[None], jnp.sum(d * d, -1), 1e12)
     return jnp.sqrt(jnp.min(d2, axis=1) + 1e-24)
+
+
+def _curve_distances(P, X, curves, valid):
+    """Distance (V, N) in pixels from the projection of each point X (N, 3) in each view to
+    that view's 2D backbone (curves (V, M, 2), valid (V, M))."""
+    h = jnp.einsum("vij,nj->vni", P, jnp.concatenate([X, jnp.ones_like(X[:, :1])], axis=-1))
+    z = h[..., 2:3]
+    proj = h[..., :2] / jnp.where(jnp.abs(z) < 1e-12, 1e-12, z)
+    return jax.vmap(_polyline_distance)(proj, curves, valid)
 
 
 def _smooth_resample(X, ok, params: ReconstructionParams):
@@ -181,21 +196,60 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
     curves = jax.vmap(lambda c, ok: _smooth_2d(c, ok, params))(curves, valid)
     counts = jnp.sum(valid, axis=1)
     has_view = counts >= 2
-    ref = jnp.argmax(counts)
     views = jnp.arange(V)
-    # F(ref, ref) is degenerate (and its gradient NaN): another view stands in for the
-    # reference itself, and that result is replaced below
-    other = jnp.where(views == ref, (ref + 1) % V, views)
-    F = jax.vmap(lambda Pb: fundamental_from_projections(P[ref], Pb))(P[other])  # (V, 3, 3)
+
+    def matches_from(ref):
+        # F(ref, ref) is degenerate (and its gradient NaN): another view stands in for the
+        # reference itself, and that result is replaced below
+        other = jnp.where(views == ref, (ref + 1) % V, views)
+        F = jax.vmap(lambda Pb: fundamental_from_projections(P[ref], Pb))(P[other])
+        return jax.vmap(lambda f, c, ok: match_curves(
+            f, curves[ref], c, valid[ref], ok, min_angle=params.min_angle,
+            max_candidates=params.max_candidates))(F, curves, valid)
+
+    if V == 2:  # the view with more valid points is the reference
+        ref = jnp.argmax(counts)
+        match = matches_from(ref)
+    else:
+        # the reference is the view whose curve the others match best (fewest bridged points):
+        # a view paired only with cameras whose baseline runs along the arm is a poor one
+        every = jax.vmap(matches_from)(views)  # leading axis: the reference
+        direct = jnp.sum((every.valid & ~every.bridged & has_view[None, :, None])
+                         & (views[:, None, None] != views[None, :, None]), axis=(1, 2))
+        score = jnp.where(has_view, direct + 1e-3 * counts, -1.0)
+        ref = jnp.argmax(score)
+        match = jax.tree.map(lambda a: a[ref], every)
     c_ref, v_ref = curves[ref], valid[ref]
-    match = jax.vmap(lambda f, c, ok: match_curves(
-        f, c_ref, c, v_ref, ok, min_angle=params.min_angle,
-        max_candidates=params.max_candidates))(F, curves, valid)
     is_ref = (views == ref)[:, None]
     x = jnp.where(is_ref[..., None], c_ref[None], match.points)  # (V, N, 2)
     ok = jnp.where(is_ref, v_ref[None], match.valid) & has_view[:, None]
     bridged = jnp.any(match.bridged & ~is_ref & has_view[:, None])
+    # with three or more views, a point bridged in one view (its epipolar line runs along the
+    # arm there) is triangulated from the views that matched it directly, if two remain
+    direct = ok & ~(match.bridged & ~is_ref)
+    ok = jnp.where((jnp.sum(direct, axis=0) >= 2)[None, :], direct, ok)
     X = triangulate(P, jnp.swapaxes(x, 0, 1), jnp.swapaxes(ok, 0, 1))  # (N, 3)
+    if V > 2:
+        # One wrong match (a pair of views whose baseline runs along the arm) must not pull a
+        # point: unless it projects onto every view's backbone within max_view_error, try
+        # leaving each view out, and keep the version nearest to all backbones (any two views
+        # agree with their own match; the others arbitrate).
+        xs = jnp.swapaxes(x, 0, 1)
+
+        def worst(keep):  # keep (V, N) → points (N, 3), worst distance to any view's curve
+            Xk = triangulate(P, xs, jnp.swapaxes(keep, 0, 1))
+            e = _curve_distances(P, jnp.where(jnp.isfinite(Xk), Xk, 0.0), curves, valid)
+            e = jnp.where(has_view[:, None], e, 0.0)
+            bad = jnp.where(jnp.all(jnp.isfinite(Xk), -1), jnp.max(e, 0), jnp.inf)
+            return Xk, bad
+
+        sets = jnp.concatenate([ok[None], ok[None] & (views[:, None, None] != views[None, :,
+                                                                                      None])])
+        sets = jnp.where((jnp.sum(sets, axis=1) >= 2)[:, None, :], sets, ok[None])
+        Xs, bad = jax.vmap(worst)(sets)  # (V + 1, N, 3), (V + 1, N)
+        pick = jnp.where(bad[0] <= params.max_view_error, 0, jnp.argmin(bad, axis=0))
+        X = jnp.take_along_axis(Xs, pick[None, :, None], axis=0)[0]
+        ok = jnp.take_along_axis(sets, pick[None, None, :], axis=0)[0]
     X_ok = jnp.all(jnp.isfinite(X), axis=-1)
 
     n_views = jnp.sum(has_view)
@@ -203,13 +257,9 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
     frame_ok = (n_views >= 2) & enough & (X_ok.sum() >= 4)
     points = _smooth_resample(X, X_ok, params)
 
-    proj = jnp.einsum("vij,nj->nvi", P, jnp.concatenate(
-        [points, jnp.ones_like(points[:, :1])], axis=-1))
-    h = proj[..., 2:3]
-    proj = proj[..., :2] / jnp.where(jnp.abs(h) < 1e-12, 1e-12, h)
-    dist = jax.vmap(_polyline_distance, in_axes=(1, 0, 0), out_axes=1)(proj, curves, valid)
-    w = has_view.astype(points.dtype)[None, :]
-    err = jnp.sqrt(jnp.sum(w * dist**2, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0))
+    dist = _curve_distances(P, points, curves, valid)  # (V, n_points)
+    w = has_view.astype(points.dtype)[:, None]
+    err = jnp.sqrt(jnp.sum(w * dist**2, axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1.0))
     point_ok = frame_ok & (err <= params.max_error)
 
     first_ref, last_ref = jnp.argmax(v_ref), N - 1 - jnp.argmax(v_ref[::-1])
