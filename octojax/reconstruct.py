@@ -23,7 +23,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from octojax.errors import InputError
-from octojax.geometry import Rig, fundamental_from_projections, triangulate
+from octojax.geometry import Rig, fundamental_from_projections, project, triangulate
 from octojax.geometry.curve_matching import match_curves
 from octojax.skeleton.curve import evaluate_spline, fit_smoothing_spline, resample_by_arc_length
 
@@ -103,13 +103,25 @@ def describe_flags(flags: int) -> list[str]:
     return [name for name, bit in FLAGS.items() if int(flags) & bit]
 
 
-def _forward_fill(points, ok):
-    """Replace each invalid point (n, D) by the last valid one before it (or the first one)."""
+def _arc_parameter(points, ok):
+    """Arc-length parameter u (n,) in [0, 1] of the valid points (n, D) of a curve, invalid
+    points bridged by straight segments between their valid neighbours, and the valid span.
+    Also the points with invalid ones zeroed, and their weights (n,)."""
     n = points.shape[0]
     i = jnp.arange(n)
     last = lax.cummax(jnp.where(ok, i, -1))
-    first = jnp.argmax(ok)
-    return points[jnp.where(last >= 0, last, first)]
+    zeroed = jnp.where(ok[:, None], points, 0.0)
+    filled = zeroed[jnp.where(last >= 0, last, jnp.argmax(ok))]  # the last valid point before
+    seg = jnp.sqrt(jnp.sum(jnp.diff(filled, axis=0) ** 2, axis=-1) + 1e-24)
+    s = jnp.concatenate([jnp.zeros((1,), points.dtype), jnp.cumsum(seg)])
+    s_lo, s_hi = s[jnp.argmax(ok)], jnp.max(jnp.where(ok, s, -jnp.inf))
+    span = jnp.maximum(s_hi - s_lo, 1e-9)
+    return jnp.clip((s - s_lo) / span, 0.0, 1.0), span, zeroed, ok.astype(points.dtype)
+
+
+def _penalty(smoothing, w):
+    """The spline penalty per unit data weight: ``smoothing`` means the same for any n."""
+    return smoothing * jnp.maximum(jnp.sum(w), 1.0) / w.shape[0]
 
 
 def _polyline_distance(points, curve, ok):
@@ -129,25 +141,14 @@ def _polyline_distance(points, curve, ok):
 def _curve_distances(P, X, curves, valid):
     """Distance (V, N) in pixels from the projection of each point X (N, 3) in each view to
     that view's 2D backbone (curves (V, M, 2), valid (V, M))."""
-    h = jnp.einsum("vij,nj->vni", P, jnp.concatenate([X, jnp.ones_like(X[:, :1])], axis=-1))
-    z = h[..., 2:3]
-    proj = h[..., :2] / jnp.where(jnp.abs(z) < 1e-12, 1e-12, z)
+    proj = jax.vmap(project, in_axes=(0, None))(P, X)  # (V, N, 2)
     return jax.vmap(_polyline_distance)(proj, curves, valid)
 
 
 def _smooth_resample(X, ok, params: ReconstructionParams):
     """Robust P-spline through the valid 3D points (n, 3), resampled to ``n_points``."""
-    filled = _forward_fill(jnp.where(ok[:, None], X, 0.0), ok)
-    seg = jnp.sqrt(jnp.sum(jnp.diff(filled, axis=0) ** 2, axis=-1) + 1e-24)
-    s = jnp.concatenate([jnp.zeros((1,), X.dtype), jnp.cumsum(seg)])
-    s_lo = s[jnp.argmax(ok)]
-    s_hi = jnp.max(jnp.where(ok, s, -jnp.inf))
-    span = jnp.maximum(s_hi - s_lo, 1e-9)
-    u = jnp.clip((s - s_lo) / span, 0.0, 1.0)
-    w = ok.astype(X.dtype)
-    # the penalty is scaled per unit data weight, so smoothing means the same for any n
-    lam = params.smoothing * jnp.maximum(jnp.sum(w), 1.0) / X.shape[0]
-    Xz = jnp.where(ok[:, None], X, 0.0)
+    u, span, Xz, w = _arc_parameter(X, ok)
+    lam = _penalty(params.smoothing, w)
     coef = fit_smoothing_spline(Xz, w, u, params.n_basis, lam)
     for _ in range(params.robust_iterations):
         r = jnp.sqrt(jnp.sum((evaluate_spline(coef, u) - Xz) ** 2, -1) + 1e-24)
@@ -178,15 +179,8 @@ def _smooth_2d(curve, ok, params: ReconstructionParams):
     own N points: removes pixel noise that would multiply epipolar crossings."""
     if params.smoothing_2d <= 0:
         return curve
-    n = curve.shape[0]
-    filled = _forward_fill(jnp.where(ok[:, None], curve, 0.0), ok)
-    seg = jnp.sqrt(jnp.sum(jnp.diff(filled, axis=0) ** 2, axis=-1) + 1e-24)
-    s = jnp.concatenate([jnp.zeros((1,), curve.dtype), jnp.cumsum(seg)])
-    s_lo, s_hi = s[jnp.argmax(ok)], jnp.max(jnp.where(ok, s, -jnp.inf))
-    u = jnp.clip((s - s_lo) / jnp.maximum(s_hi - s_lo, 1e-9), 0.0, 1.0)
-    w = ok.astype(curve.dtype)
-    lam = params.smoothing_2d * jnp.maximum(jnp.sum(w), 1.0) / n
-    coef = fit_smoothing_spline(jnp.where(ok[:, None], curve, 0.0), w, u, params.n_basis, lam)
+    u, _, zeroed, w = _arc_parameter(curve, ok)
+    coef = fit_smoothing_spline(zeroed, w, u, params.n_basis, _penalty(params.smoothing_2d, w))
     # evaluate at each point's own parameter: the validity pattern is kept
     return jnp.where(ok[:, None], evaluate_spline(coef, u), curve)
 

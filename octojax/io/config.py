@@ -132,8 +132,8 @@ def _points(value, where: str, path: Path, ncols: int, min_rows: int) -> np.ndar
     except (TypeError, ValueError):
         a = None
     if a is None or a.ndim != 2 or a.shape[1] != ncols or len(a) < min_rows:
-        raise InputError(f"{path}: {where} must be a list of at least {min_rows} "
-                         f"[{', '.join('xyf'[:ncols]) if ncols < 3 else 'x, y, frame'}] "
+        form = "[x, y]" if ncols == 2 else "[x, y, frame]"
+        raise InputError(f"{path}: {where} must be a list of at least {min_rows} {form} "
                          f"points; got {str(value)[:80]}.")
     if not np.all(np.isfinite(a)):
         raise InputError(f"{path}: {where} holds a non-finite number.")
