@@ -18,6 +18,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
@@ -91,29 +92,34 @@ def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpo
     """P from the seeds (§3.1): ``P_iK = w_iK / Σ_{L∈C} w_iL`` for non-seeds, ``P_II = 1``.
 
     ``m``: the row capacity (:func:`row_capacity`). ``sparsify``: drop a row's entries below
-    10 % when together they hold at most 40 % of its weight, and renormalise.
+    10 % when together they hold at most 40 % of its weight, and renormalise. Each row's
+    entries come first (slots ``0 … nnz − 1``), padding after.
     """
     N, E = graph.n_nodes, graph.src.shape[0]
     src, dst, w = graph.src, graph.dst, graph.weight
     coarse_index = jnp.where(seeds, jnp.cumsum(seeds) - 1, -1).astype(jnp.int32)
     use = seeds[dst] & ~seeds[src] & (w > 0) & graph.valid[src]
-    # rank of each used edge within its source row, by a stable sort on the source
-    order = jnp.argsort(jnp.where(use, src, N), stable=True)
-    s_sorted = jnp.where(use, src, N)[order]
-    first = jnp.searchsorted(s_sorted, s_sorted, side="left")
-    rank_sorted = jnp.arange(E) - first
-    rank = jnp.zeros((E,), jnp.int32).at[order].set(rank_sorted.astype(jnp.int32))
-    slot = jnp.where(use & (rank < m), rank, m)  # m: dropped (never for the right capacity)
-    cols = jnp.zeros((N, m + 1), jnp.int32).at[src, slot].set(coarse_index[dst])
-    vals = jnp.zeros((N, m + 1), w.dtype).at[src, slot].set(jnp.where(use, w, 0.0))
+    # each used edge's rank within its row: m rounds, each taking every row's lowest free edge
+    # (no sort: XLA's CPU sort is ~10× slower than these segment reductions)
+    eid = jnp.arange(E, dtype=jnp.int32)
+
+    def take_first(k, state):
+        rank, free = state
+        first = jax.ops.segment_min(jnp.where(free, eid, E), src, N)
+        hit = free & (first[src] == eid)
+        return jnp.where(hit, k, rank), free & ~hit
+
+    rank, _ = lax.fori_loop(0, m, take_first, (jnp.full((E,), m, jnp.int32), use))
+    cols = jnp.zeros((N, m + 1), jnp.int32).at[src, rank].set(coarse_index[dst])
+    vals = jnp.zeros((N, m + 1), w.dtype).at[src, rank].set(jnp.where(use, w, 0.0))
     cols, vals = cols[:, :m], vals[:, :m]
-    total = jnp.sum(vals, axis=1, keepdims=True)
-    vals = vals / jnp.maximum(total, _TINY)
+    vals = vals / jnp.maximum(jnp.sum(vals, axis=1, keepdims=True), _TINY)
     if sparsify:
         small = (vals > 0) & (vals < 0.1)
         dropped = jnp.sum(jnp.where(small, vals, 0.0), axis=1, keepdims=True)
         vals = jnp.where(small & (dropped <= 0.4), 0.0, vals)
         vals = vals / jnp.maximum(jnp.sum(vals, axis=1, keepdims=True), _TINY)
+        cols, vals = _left_align(cols, vals)
     seed_row = jnp.zeros((m,), w.dtype).at[0].set(1.0)
     vals = jnp.where(seeds[:, None], seed_row[None, :], vals)
     cols = jnp.where(seeds[:, None], jnp.maximum(coarse_index, 0)[:, None], cols)
@@ -121,105 +127,181 @@ def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpo
     return Interpolation(cols, vals, seeds, coarse_index, jnp.sum(seeds).astype(jnp.int32))
 
 
-_BIG = jnp.iinfo(jnp.int32).max
+def _left_align(cols, vals):
+    """Move each row's nonzero entries to its first slots, keeping their order."""
+    N, m = cols.shape
+    keep = vals > 0
+    pos = jnp.where(keep, jnp.cumsum(keep, axis=1) - 1, m)
+    rows = jnp.broadcast_to(jnp.arange(N)[:, None], (N, m))
+    cols = jnp.zeros((N, m + 1), cols.dtype).at[rows, pos].set(cols)[:, :m]
+    vals = jnp.zeros((N, m + 1), vals.dtype).at[rows, pos].set(vals)[:, :m]
+    return cols, vals
 
 
-def _coalesce(a, b, v, keep, size: int):
-    """Sum the values v over equal (a, b) pairs (int32, no overflow) where ``keep``: returns
-    ``size`` slots (a, b, v, valid) in (a, b) order, and the number of distinct pairs."""
-    a = jnp.where(keep, a, _BIG).astype(jnp.int32)
-    b = jnp.where(keep, b, _BIG).astype(jnp.int32)
-    a, b, v, keep = lax.sort((a, b, v, keep), num_keys=2)  # one pass, values carried along
-    new = jnp.concatenate([jnp.ones((1,), bool), (a[1:] != a[:-1]) | (b[1:] != b[:-1])])
-    seg = jnp.where(keep, jnp.cumsum(new) - 1, size)  # dropped entries → an overflow slot
-    seg = jnp.minimum(seg, size)
-    vs = jax.ops.segment_sum(jnp.where(keep, v, 0.0), seg, size + 1)[:size]
-    out_a = jnp.zeros((size + 1,), jnp.int32).at[seg].set(a)[:size]
-    out_b = jnp.zeros((size + 1,), jnp.int32).at[seg].set(b)[:size]
-    count = jnp.sum(new & keep)
-    valid = jnp.arange(size) < count
-    return out_a, out_b, jnp.where(valid, vs, 0.0), valid, count
-
-
-def _wp_terms(graph: Graph, P: Interpolation):
-    """The terms of W P (N_f × N_c), W with its internal couplings on the diagonal:
-    rows i, columns L, values; (E + N)·m entries."""
-    m, N = P.cols.shape[1], graph.n_nodes
-    rows = jnp.concatenate([jnp.repeat(graph.src, m), jnp.repeat(jnp.arange(N, dtype=jnp.int32),
-                                                                   m)])
-    cols = jnp.concatenate([P.cols[graph.dst].reshape(-1), P.cols.reshape(-1)])
-    vals = jnp.concatenate([(graph.weight[:, None] * P.vals[graph.dst]).reshape(-1),
-                            (graph.internal[:, None] * P.vals).reshape(-1)])
-    return rows, cols, vals
+def _fine_pairs(graph: Graph, P: Interpolation):
+    """The fine couplings Galerkin sums over, each undirected edge once: (i, j, w, count)
+    for every edge with i < j, then every node's internal coupling as (i, i, W_ii / 2); count
+    = the terms ``P_iK P_jL`` it makes (nonzero entries of row i × row j)."""
+    N = graph.n_nodes
+    nnz = jnp.sum(P.vals > 0, axis=1).astype(jnp.int32)
+    node = jnp.arange(N, dtype=jnp.int32)
+    i = jnp.concatenate([graph.src, node])
+    j = jnp.concatenate([graph.dst, node])
+    w = jnp.concatenate([jnp.where(graph.src < graph.dst, graph.weight, 0.0),
+                         0.5 * graph.internal])
+    return i, j, w, jnp.where(w > 0, nnz[i] * nnz[j], 0), nnz
 
 
 @jax.jit
-def count_wp(graph: Graph, P: Interpolation):
-    """Host helper: distinct (i, L) entries of W P."""
-    i, L, v = _wp_terms(graph, P)
-    return _coalesce(i, L, v, v > 0, 1)[4]
+def count_terms(graph: Graph, P: Interpolation):
+    """Host helper: the number of nonzero terms ``w_ij P_iK P_jL`` of Pᵀ W P."""
+    return jnp.sum(_fine_pairs(graph, P)[3])
 
 
-def _ptwp_terms(graph: Graph, P: Interpolation, n_wp: int):
-    """The terms of Pᵀ (W P): (K, L, value), from W P coalesced to ``n_wp`` entries."""
-    i, L, v = _wp_terms(graph, P)
-    i, L, a, ok, _ = _coalesce(i, L, v, v > 0, n_wp)
-    m = P.cols.shape[1]
-    K = P.cols[i].reshape(-1)
-    val = (P.vals[i] * a[:, None]).reshape(-1)
-    L = jnp.repeat(L, m)
-    ok = jnp.repeat(ok, m) & (val > 0)
-    return K, L, val, ok
+def _mix(x):
+    x = x.astype(jnp.uint32) * jnp.uint32(0x9E3779B1)
+    return (x ^ (x >> 15)).astype(jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames="n_wp")
-def count_coarse_edges(graph: Graph, P: Interpolation, n_wp: int):
-    """Host helper: distinct off-diagonal (K, L) pairs of Pᵀ W P."""
-    K, L, v, ok = _ptwp_terms(graph, P, n_wp)
-    return _coalesce(K, L, v, ok & (K != L), 1)[4]
+def _probe_rounds(owner, ids, a, b, h, done, key_a, key_b, stop):
+    """Linear-probing rounds for the pairs ``(a, b)`` (indices ``ids`` into ``key_a, key_b``;
+    first probe ``h``) until at most ``stop`` are left without a slot: each claims its probe
+    slot if empty (the lowest index wins) and is done once the slot's owner holds its pair."""
+    size, n = owner.shape[0], key_a.shape[0]
+
+    def body(state):
+        owner, probe, done = state
+        p = (h + probe) & (size - 1)
+        claim = ~done & (owner[p] == n)
+        owner = owner.at[jnp.where(claim, p, size)].min(ids, mode="drop")
+        o = owner[p]
+        oc = jnp.minimum(o, n - 1)
+        done = done | ((o < n) & (key_a[oc] == a) & (key_b[oc] == b))
+        return owner, jnp.where(done, probe, probe + 1), done
+
+    return lax.while_loop(lambda s: jnp.sum(~s[2]) > stop, body,
+                          (owner, jnp.zeros(a.shape, jnp.int32), done))
 
 
-@functools.partial(jax.jit, static_argnames=("n_coarse", "n_wp", "n_edges"))
-def galerkin(graph: Graph, P: Interpolation, n_coarse: int, n_wp: int, n_edges: int,
-             alpha_intensity: float = 20.0) -> tuple[Graph, Graph]:
-    """The coarse graph (padded to ``n_coarse`` nodes, ``n_edges`` directed edges).
+def _hash_slots(a, b, active, n_rows: int, size: int):
+    """One slot of a table of ``size`` (a power of two, at least the number of distinct
+    pairs) per active pair (a, b), ``a < n_rows``, equal pairs sharing theirs: open addressing
+    with linear probing, all pairs at once in parallel rounds. The first probe of (a, b) lies
+    in a's own stretch of the table (``size / n_rows`` slots), so neighbouring aggregates hit
+    nearby memory. After the first rounds the few pairs still probing are gathered into a
+    short array. Returns (slot, owner): owner[s] = index of the pair that holds slot s, or
+    ``len(a)`` for an empty slot."""
+    n = a.shape[0]
+    stride = max(size // n_rows, 1)
+    h = (a * stride + (_mix(b) & (stride - 1))) & (size - 1)
+    ids = jnp.arange(n, dtype=jnp.int32)
+    owner = jnp.full((size,), n, jnp.int32)
+    few = max(n // 16, 8)
+    owner, probe, done = _probe_rounds(owner, ids, a, b, h, ~active, a, b, few)
+    # the stragglers (at most `few`), padded with index n (done, out of range)
+    pos = jnp.where(~done, jnp.cumsum(~done) - 1, few)
+    idx = jnp.full((few + 1,), n, jnp.int32).at[pos].set(ids)[:few]
+    ic = jnp.minimum(idx, n - 1)
+    owner, p2, _ = _probe_rounds(owner, idx, a[ic], b[ic], (h[ic] + probe[ic]) & (size - 1),
+                                 idx == n, a, b, 0)
+    probe = probe.at[idx].add(p2, mode="drop")
+    return (h + probe) & (size - 1), owner
 
-    Couplings ``W_c = Pᵀ (W P)`` in two sparse products, each coalesced (``n_wp``: the
-    entries of W P, from :func:`count_wp`; peak memory O((E + N)·m) for rows of P with at most
-    m entries); the off-diagonal goes to edges, the diagonal to ``internal``. Volumes
-    ``V_K = Σ_i P_iK V_i``, features ``Q_K = Σ_i P_iK V_i Q_i / V_K``. Returns (plain,
-    reweighted): the second has its edge couplings multiplied by ``exp(−alpha_intensity
-    |ΔQ_intensity|)`` (§3.1's feature re-weighting), for the next coarsening; saliency uses
-    the plain one.
-    """
-    Nc = n_coarse
-    K, L, v, ok = _ptwp_terms(graph, P, n_wp)
-    on_diag = ok & (K == L)
-    diag = jax.ops.segment_sum(jnp.where(on_diag, v, 0.0), jnp.where(on_diag, K, 0), Nc)
-    src, dst, w, real, _ = _coalesce(K, L, v, ok & (K != L), n_edges)
+
+@functools.partial(jax.jit, static_argnames=("n_coarse", "n_terms"))
+def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_terms: int,
+                    alpha_intensity, drop):
+    """Every term of Pᵀ W P (``n_terms``: at least :func:`count_terms`): the diagonal summed
+    per aggregate, the off-diagonal per undirected pair (K < L) in a hash table of
+    ``n_terms`` slots; volumes, features, cut, re-weighted couplings, and which pairs stay."""
+    i, j, w, count, nnz = _fine_pairs(graph, P)
+    start = jnp.cumsum(count) - count
+    # term t belongs to the fine pair whose first term is the last start ≤ t
+    marker = jnp.zeros((n_terms,), jnp.int32).at[jnp.where(count > 0, start, n_terms)].max(
+        jnp.arange(i.shape[0], dtype=jnp.int32), mode="drop")
+    e = lax.cummax(marker)
+    t = jnp.arange(n_terms, dtype=start.dtype)
+    ok = t < jnp.sum(count)
+    local = (t - start[e]).astype(jnp.int32)
+    nj = jnp.maximum(nnz[j[e]], 1)
+    a, b = local // nj, local % nj
+    K, L = P.cols[i[e], a], P.cols[j[e], b]
+    v = jnp.where(ok, w[e] * P.vals[i[e], a] * P.vals[j[e], b], 0.0)
+    # each undirected fine pair stands for w_ij and w_ji: twice on the diagonal, and once per
+    # orientation of an off-diagonal coarse pair (both orientations share one table entry)
+    diag = jax.ops.segment_sum(jnp.where(K == L, 2.0 * v, 0.0), K, n_coarse)
+    off = ok & (K != L) & (v > 0)
+    lo, hi = jnp.minimum(K, L), jnp.maximum(K, L)
+    slot, owner = _hash_slots(lo, hi, off, n_coarse, n_terms)
+    wc = jax.ops.segment_sum(jnp.where(off, v, 0.0), jnp.where(off, slot, n_terms),
+                             n_terms + 1)[:n_terms]
+    used = owner < n_terms
+    rep = jnp.minimum(owner, n_terms - 1)
+    lo, hi = jnp.where(used, lo[rep], 0), jnp.where(used, hi[rep], 0)
+    wc = jnp.where(used, wc, 0.0)
+    cut = jax.ops.segment_sum(wc, lo, n_coarse) + jax.ops.segment_sum(wc, hi, n_coarse)
     pv = P.vals * graph.volume[:, None]  # (N, m) P_iK V_i
     rows = P.cols.reshape(-1)
-    vol = jax.ops.segment_sum(pv.reshape(-1), rows, Nc)
+    vol = jax.ops.segment_sum(pv.reshape(-1), rows, n_coarse)
     feats = jax.ops.segment_sum((pv[..., None] * graph.features[:, None, :]).reshape(
-        -1, graph.features.shape[1]), rows, Nc) / jnp.maximum(vol, _TINY)[:, None]
-    valid = jnp.arange(Nc) < P.n_coarse
-    plain = Graph(src, dst, w, valid, vol, feats, diag)
-    dI = jnp.abs(feats[src, 0] - feats[dst, 0])
-    reweighted = Graph(src, dst, w * jnp.exp(-alpha_intensity * dI), valid, vol, feats, diag)
-    return plain, reweighted
+        -1, graph.features.shape[1]), rows, n_coarse) / jnp.maximum(vol, _TINY)[:, None]
+    wr = wc * jnp.exp(-alpha_intensity * jnp.abs(feats[lo, 0] - feats[hi, 0]))
+    strongest = jnp.maximum(jax.ops.segment_max(wr, lo, n_coarse),
+                            jax.ops.segment_max(wr, hi, n_coarse))
+    keep = used & (wr > 0) & (wr >= drop * jnp.minimum(strongest[lo], strongest[hi]))
+    return lo, hi, wr, keep, diag, vol, feats, cut
 
 
-def saliency(graph: Graph) -> Float[Array, " N"]:
+@functools.partial(jax.jit, static_argnames="n_pairs")
+def _compact(lo, hi, wr, keep, diag, vol, feats, n_valid, n_pairs: int) -> Graph:
+    """The kept pairs of the table as ``n_pairs`` undirected edges, both directions stored."""
+    pos = jnp.where(keep, jnp.cumsum(keep) - 1, n_pairs)
+    a = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(lo)[:n_pairs]
+    b = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(hi)[:n_pairs]
+    u = jnp.zeros((n_pairs + 1,), wr.dtype).at[pos].set(wr)[:n_pairs]
+    valid = jnp.arange(vol.shape[0]) < n_valid
+    return Graph(jnp.concatenate([a, b]), jnp.concatenate([b, a]), jnp.concatenate([u, u]),
+                 valid, vol, feats, diag)
+
+
+def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: float = 20.0,
+             drop: float = 0.0) -> tuple[Graph, Float[Array, " Nc"]]:
+    """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut (host
+    function; three jitted steps).
+
+    Couplings ``W_c = Pᵀ W P``, summed term by term over the fine couplings (``w_ij P_iK
+    P_jL``, each undirected edge once) *(no sort: the terms are coalesced in a hash table
+    filled in parallel rounds, as XLA's CPU sort is ~10× slower)*; the off-diagonal goes to
+    edges, the diagonal to ``internal``; ``cut`` (Nc,) = ``Σ_{L≠K} W_KL`` for the saliency.
+    Volumes ``V_K = Σ_i P_iK V_i``, features ``Q_K = Σ_i P_iK V_i Q_i / V_K``. The returned
+    edges are re-weighted by ``exp(−alpha_intensity |ΔQ_intensity|)`` (§3.1), and a coupling
+    weaker than ``drop`` × the strongest of both its ends is dropped *(ours: keeps coarse
+    graphs sparse in 3D, where Galerkin products fill in)*; ``alpha_intensity = drop = 0``
+    gives Pᵀ W P itself.
+    """
+    n_terms = bucket(int(count_terms(graph, P)))
+    *table, cut = _galerkin_table(graph, P, n_coarse, n_terms, alpha_intensity, drop)
+    n_pairs = bucket(int(jnp.sum(table[3])))
+    return _compact(*table, P.n_coarse, n_pairs), cut
+
+
+def bucket(n: int) -> int:
+    """The padded size for n entries: the next power of two (at least 8)."""
+    return 1 << max(int(np.ceil(np.log2(max(n, 1)))), 3)
+
+
+def saliency(graph: Graph, cut=None) -> Float[Array, " N"]:
     """Γ per aggregate (§3.1): cut / internal coupling, ``Σ_{L≠K} W_KL / (0.5 W_KK)``, from
-    the plain Galerkin graph of a level ≥ 1. Equals ``uᵀ W (1 − u) / (0.5 uᵀ W u)`` on the
+    a level ≥ 1 (``cut``: from :func:`galerkin`, before re-weighting; default: the graph's
+    degree). Equals ``uᵀ W (1 − u) / (0.5 uᵀ W u)`` on the
     finest graph with u the aggregate's memberships (``uᵀ L u`` when they are 0/1). Low Γ =
     salient. Padding nodes and aggregates without internal coupling get +inf."""
-    cut = graph.degree()
+    cut = graph.degree() if cut is None else cut
     ok = graph.valid & (graph.internal > _TINY)
     return jnp.where(ok, cut / jnp.where(ok, 0.5 * graph.internal, 1.0), jnp.inf)
 
 
-def normalized_saliency(graph: Graph) -> Float[Array, " N"]:
+def normalized_saliency(graph: Graph, cut=None) -> Float[Array, " N"]:
     """Γ · V^(1/3): for a compact space-time blob the cut grows as V^(2/3) and the internal
     coupling as V, so this compares aggregates of different sizes and levels."""
-    return saliency(graph) * jnp.cbrt(jnp.maximum(graph.volume, 0.0))
+    return saliency(graph, cut) * jnp.cbrt(jnp.maximum(graph.volume, 0.0))

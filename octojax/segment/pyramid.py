@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array
 
 from octojax.errors import InputError
 from octojax.segment.coarsen import (
     Interpolation,
-    count_coarse_edges,
-    count_wp,
+    bucket,
     galerkin,
     interpolation,
     row_capacity,
@@ -37,25 +37,30 @@ class SWAParams:
     """alpha : intensity coupling exp(−alpha |ΔI|) on the finest graph (≈ 10);
     beta : the seed rule's strength (≈ 0.2); alpha_intensity : re-weighting of coarse
     couplings by mean-intensity difference (≈ 20); sparsify : drop weak interpolation
-    weights; min_shrink : stop when a level keeps more than this share of the nodes;
+    weights; drop : drop coarse couplings weaker than this share of the strongest at
+    both their ends; min_shrink : stop when a level keeps more than this share of the nodes;
     max_levels : at most this many levels above the voxels."""
 
     alpha: float = 10.0
     beta: float = 0.2
     alpha_intensity: float = 20.0
     sparsify: bool = True
+    drop: float = 0.01
     min_shrink: float = 0.9
     max_levels: int = 30
 
 
 @dataclass
 class Level:
-    """One level s ≥ 1: the interpolation from level s − 1, the plain coarse graph, its real
-    node count and each aggregate's saliency Γ (padded entries +inf); ``coarsened`` is the
-    graph of level s − 1 the seeds were chosen on (kept when asked, for checks)."""
+    """One level s ≥ 1: the interpolation P from level s − 1; the coarse graph (its couplings
+    re-weighted and sparsified, as the next level coarsens it; volumes, features and internal
+    couplings of the aggregates); each aggregate's cut before re-weighting; the real node
+    count; the saliency Γ (padded entries +inf); ``coarsened``: the graph of level s − 1 the
+    seeds were chosen on (kept when asked, for checks)."""
 
     P: Interpolation
     graph: Graph
+    cut: Array
     n: int
     gamma: np.ndarray
     coarsened: Graph | None = None
@@ -70,10 +75,6 @@ class Pyramid:
     def n_levels(self) -> int:
         """Levels above the voxels."""
         return len(self.levels)
-
-
-def _bucket(n: int) -> int:
-    return 1 << max(int(np.ceil(np.log2(max(n, 1)))), 3)
 
 
 def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = False,
@@ -91,17 +92,14 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         nc = int(jnp.sum(seeds))
         if nc <= 1 or nc > params.min_shrink * n:
             break
-        m = _bucket(row_capacity(g, seeds))
+        m = bucket(row_capacity(g, seeds))
         P = interpolation(g, seeds, m, params.sparsify)
-        Nc = _bucket(nc)
-        n_wp = _bucket(int(count_wp(g, P)))
-        ne = _bucket(int(count_coarse_edges(g, P, n_wp)))
-        plain, reweighted = galerkin(g, P, Nc, n_wp, ne, params.alpha_intensity)
-        pyr.levels.append(Level(P, plain, nc, np.asarray(saliency(plain)),
+        coarse, cut = galerkin(g, P, bucket(nc), params.alpha_intensity, params.drop)
+        pyr.levels.append(Level(P, coarse, cut, nc, np.asarray(saliency(coarse, cut)),
                                 g if keep_graphs else None))
         if progress is not None:
             progress("SWA levels", s, params.max_levels)
-        g, n = reweighted, nc
+        g, n = coarse, nc
     return pyr
 
 
@@ -146,6 +144,7 @@ def auto_level(pyramid: Pyramid, clicks) -> int:
         lab = labels(pyramid, s)
         ids = lab[np.round(clicks[:, 2]).astype(int), np.round(clicks[:, 1]).astype(int),
                   np.round(clicks[:, 0]).astype(int)]
-        g = np.asarray(normalized_saliency(pyramid.levels[s - 1].graph))
+        lv = pyramid.levels[s - 1]
+        g = np.asarray(normalized_saliency(lv.graph, lv.cut))
         scores.append(float(np.mean(g[ids])))
     return int(np.argmin(scores)) + 1

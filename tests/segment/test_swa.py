@@ -10,8 +10,8 @@ from octojax.segment import (
     SWAParams,
     build_pyramid,
     dense_weights,
+    galerkin,
     labels,
-    saliency,
     silhouettes,
     voxel_graph,
 )
@@ -74,8 +74,10 @@ def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
     lv = pyr.levels[0]
     P = _dense_P(lv)
     W = dense_weights(lv.coarsened)
-    Wc = dense_weights(lv.graph)
+    exact, cut = galerkin(lv.coarsened, lv.P, lv.graph.n_nodes, alpha_intensity=0.0, drop=0.0)
+    Wc = dense_weights(exact)
     assert np.allclose(Wc, P.T @ W @ P, atol=1e-10)
+    assert np.allclose(np.asarray(cut), np.asarray(exact.degree()))
     L = np.diag(W.sum(1)) - W
     Lc = P.T @ L @ P
     assert np.allclose(Lc, Lc.T) and np.allclose(Lc.sum(1), 0.0, atol=1e-9)
@@ -89,7 +91,7 @@ def test_saliency_matches_the_finest_graph(pyramid):
     lv = pyr.levels[0]
     P = _dense_P(lv)
     W = dense_weights(lv.coarsened)
-    gamma = np.asarray(saliency(lv.graph))
+    gamma = lv.gamma
     for K in (0, 7, lv.n // 2, lv.n - 1):
         u = P[:, K]
         direct = u @ W @ (1 - u) / (0.5 * u @ W @ u)
