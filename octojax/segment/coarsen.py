@@ -80,18 +80,25 @@ def select_seeds(graph: Graph, beta: float = 0.2, max_rounds: int = 64) -> Bool[
     return seeds | unsatisfied(seeds)
 
 
-def row_capacity(graph: Graph, seeds) -> int:
-    """Host: the most entries any row of P needs (its seed neighbours, or 1 for a seed)."""
+@jax.jit
+def _seed_counts(graph: Graph, seeds):
     counts = jax.ops.segment_sum((seeds[graph.dst] & (graph.weight > 0)).astype(jnp.int32),
                                  graph.src, graph.n_nodes)
-    return int(jnp.max(jnp.where(seeds, 1, counts)))
+    return jnp.sum(seeds), jnp.max(jnp.where(seeds, 1, counts))
+
+
+def seed_counts(graph: Graph, seeds) -> tuple[int, int]:
+    """Host: the number of seeds, and the row capacity of P (the most entries any row needs:
+    its seed neighbours, or 1 for a seed)."""
+    n, m = _seed_counts(graph, seeds)
+    return int(n), int(m)
 
 
 @functools.partial(jax.jit, static_argnames=("m", "sparsify"))
 def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpolation:
     """P from the seeds (§3.1): ``P_iK = w_iK / Σ_{L∈C} w_iL`` for non-seeds, ``P_II = 1``.
 
-    ``m``: the row capacity (:func:`row_capacity`). ``sparsify``: drop a row's entries below
+    ``m``: at least the row capacity (:func:`seed_counts`). ``sparsify``: drop a row's entries below
     10 % when together they hold at most 40 % of its weight, and renormalise. Each row's
     entries come first (slots ``0 … nnz − 1``), padding after.
     """
@@ -147,7 +154,7 @@ def _fine_pairs(graph: Graph, P: Interpolation):
     node = jnp.arange(N, dtype=jnp.int32)
     i = jnp.concatenate([graph.src, node])
     j = jnp.concatenate([graph.dst, node])
-    w = jnp.concatenate([jnp.where(graph.src < graph.dst, graph.weight, 0.0),
+    w = jnp.concatenate([jnp.where(graph.src < graph.dst, graph.plain, 0.0),
                          0.5 * graph.internal])
     return i, j, w, jnp.where(w > 0, nnz[i] * nnz[j], 0), nnz
 
@@ -249,19 +256,20 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_terms: int,
     strongest = jnp.maximum(jax.ops.segment_max(wr, lo, n_coarse),
                             jax.ops.segment_max(wr, hi, n_coarse))
     keep = used & (wr > 0) & (wr >= drop * jnp.minimum(strongest[lo], strongest[hi]))
-    return lo, hi, wr, keep, diag, vol, feats, cut
+    return lo, hi, wr, wc, keep, diag, vol, feats, cut
 
 
 @functools.partial(jax.jit, static_argnames="n_pairs")
-def _compact(lo, hi, wr, keep, diag, vol, feats, n_valid, n_pairs: int) -> Graph:
+def _compact(lo, hi, wr, wc, keep, diag, vol, feats, n_valid, n_pairs: int) -> Graph:
     """The kept pairs of the table as ``n_pairs`` undirected edges, both directions stored."""
     pos = jnp.where(keep, jnp.cumsum(keep) - 1, n_pairs)
     a = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(lo)[:n_pairs]
     b = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(hi)[:n_pairs]
     u = jnp.zeros((n_pairs + 1,), wr.dtype).at[pos].set(wr)[:n_pairs]
+    c = jnp.zeros((n_pairs + 1,), wc.dtype).at[pos].set(wc)[:n_pairs]
     valid = jnp.arange(vol.shape[0]) < n_valid
     return Graph(jnp.concatenate([a, b]), jnp.concatenate([b, a]), jnp.concatenate([u, u]),
-                 valid, vol, feats, diag)
+                 valid, vol, feats, diag, jnp.concatenate([c, c]))
 
 
 def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: float = 20.0,
@@ -269,27 +277,32 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut (host
     function; three jitted steps).
 
-    Couplings ``W_c = Pᵀ W P``, summed term by term over the fine couplings (``w_ij P_iK
+    Couplings ``W_c = Pᵀ W P`` of the plain couplings, summed term by term (``w_ij P_iK
     P_jL``, each undirected edge once) *(no sort: the terms are coalesced in a hash table
     filled in parallel rounds, as XLA's CPU sort is ~10× slower)*; the off-diagonal goes to
     edges, the diagonal to ``internal``; ``cut`` (Nc,) = ``Σ_{L≠K} W_KL`` for the saliency.
     Volumes ``V_K = Σ_i P_iK V_i``, features ``Q_K = Σ_i P_iK V_i Q_i / V_K``. The returned
-    edges are re-weighted by ``exp(−alpha_intensity |ΔQ_intensity|)`` (§3.1), and a coupling
+    graph's ``weight`` is ``plain · exp(−alpha_intensity |ΔQ_intensity|)`` (§3.1's
+    re-weighting) *(ours: applied to the plain product at each level, not compounded over
+    levels — compounded, small differences in mean intensity along a shaded arm cut it into
+    isolated pieces)*, and a coupling
     weaker than ``drop`` × the strongest of both its ends is dropped *(ours: keeps coarse
     graphs sparse in 3D, where Galerkin products fill in)*; ``alpha_intensity = drop = 0``
     gives Pᵀ W P itself.
     """
-    n_terms = bucket(int(count_terms(graph, P)))
+    n_terms = bucket(int(count_terms(graph, P)), 1 << 16)
     *table, cut = _galerkin_table(graph, P, n_coarse, n_terms, alpha_intensity, drop)
-    n_pairs = bucket(int(jnp.sum(table[3])))
+    n_pairs = bucket(int(jnp.sum(table[4])), 1 << 13)
     return _compact(*table, P.n_coarse, n_pairs), cut
 
 
-def bucket(n: int) -> int:
-    """The padded size for n entries: the next power of two (at least 8)."""
-    return 1 << max(int(np.ceil(np.log2(max(n, 1)))), 3)
+def bucket(n: int, least: int = 8) -> int:
+    """The padded size for n entries: the next power of two, at least ``least`` (a power of
+    two) — small levels then share their shapes, and compile once."""
+    return max(1 << int(np.ceil(np.log2(max(n, 1)))), least)
 
 
+@jax.jit
 def saliency(graph: Graph, cut=None) -> Float[Array, " N"]:
     """Γ per aggregate (§3.1): cut / internal coupling, ``Σ_{L≠K} W_KL / (0.5 W_KK)``, from
     a level ≥ 1 (``cut``: from :func:`galerkin`, before re-weighting; default: the graph's
@@ -301,6 +314,7 @@ def saliency(graph: Graph, cut=None) -> Float[Array, " N"]:
     return jnp.where(ok, cut / jnp.where(ok, 0.5 * graph.internal, 1.0), jnp.inf)
 
 
+@jax.jit
 def normalized_saliency(graph: Graph, cut=None) -> Float[Array, " N"]:
     """Γ · V^(1/3): for a compact space-time blob the cut grows as V^(2/3) and the internal
     coupling as V, so this compares aggregates of different sizes and levels."""

@@ -23,7 +23,9 @@ FEATURES = ("intensity", "intensity2", "x", "y", "t")
 class Graph(eqx.Module):
     """A graph of N (padded) nodes and E (padded) directed edges.
 
-    src, dst : (E,) int32 edge ends; weight : (E,) couplings (0 on padding);
+    src, dst : (E,) int32 edge ends; weight : (E,) couplings (0 on padding), re-weighted by
+    the aggregates' features — seeds and interpolation use these; plain : (E,) the same
+    couplings before this level's re-weighting — the Galerkin product sums these;
     valid : (N,) real nodes; volume : (N,) voxels per node (Σ of fine volumes);
     features : (N, 5) means of :data:`FEATURES` over the node's voxels; internal : (N,) the
     coupling inside each aggregate (the diagonal of the Galerkin product; 0 for voxels).
@@ -36,6 +38,7 @@ class Graph(eqx.Module):
     volume: Float[Array, " N"]
     features: Float[Array, "N 5"]
     internal: Float[Array, " N"]
+    plain: Float[Array, " E"]
 
     @property
     def n_nodes(self) -> int:
@@ -84,13 +87,14 @@ def _voxel_graph(volume, alpha):
     tt, yy, xx = jnp.meshgrid(jnp.arange(T), jnp.arange(H), jnp.arange(W), indexing="ij")
     feats = jnp.stack([I, I * I, xx.reshape(-1), yy.reshape(-1), tt.reshape(-1)], axis=1)
     return Graph(src, dst, w, jnp.ones((N,), bool), jnp.ones((N,), volume.dtype),
-                 feats.astype(volume.dtype), jnp.zeros((N,), volume.dtype))
+                 feats.astype(volume.dtype), jnp.zeros((N,), volume.dtype), w)
 
 
-def dense_weights(graph: Graph) -> np.ndarray:
-    """The (N, N) coupling matrix of a small graph, on the host (tests, inspection), with the
-    internal couplings on the diagonal."""
+def dense_weights(graph: Graph, plain: bool = False) -> np.ndarray:
+    """The (N, N) coupling matrix of a small graph (``plain``: before re-weighting), on the
+    host (tests, inspection), with the internal couplings on the diagonal."""
     W = np.zeros((graph.n_nodes,) * 2)
-    np.add.at(W, (np.asarray(graph.src), np.asarray(graph.dst)), np.asarray(graph.weight))
+    w = graph.plain if plain else graph.weight
+    np.add.at(W, (np.asarray(graph.src), np.asarray(graph.dst)), np.asarray(w))
     W[np.diag_indices_from(W)] += np.asarray(graph.internal)
     return W

@@ -25,8 +25,8 @@ from octojax.segment.coarsen import (
     bucket,
     galerkin,
     interpolation,
-    row_capacity,
     saliency,
+    seed_counts,
     select_seeds,
 )
 from octojax.segment.graph import Graph, voxel_graph
@@ -89,12 +89,11 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
     pyr = Pyramid(tuple(volume.shape))
     for s in range(1, params.max_levels + 1):
         seeds = select_seeds(g, params.beta)
-        nc = int(jnp.sum(seeds))
+        nc, capacity = seed_counts(g, seeds)
         if nc <= 1 or nc > params.min_shrink * n:
             break
-        m = bucket(row_capacity(g, seeds))
-        P = interpolation(g, seeds, m, params.sparsify)
-        coarse, cut = galerkin(g, P, bucket(nc), params.alpha_intensity, params.drop)
+        P = interpolation(g, seeds, bucket(capacity, 16), params.sparsify)
+        coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop)
         pyr.levels.append(Level(P, coarse, cut, nc, np.asarray(saliency(coarse, cut)),
                                 g if keep_graphs else None))
         if progress is not None:
@@ -108,12 +107,11 @@ def labels(pyramid: Pyramid, level: int) -> np.ndarray:
     if not 0 <= level <= pyramid.n_levels:
         raise InputError(f"`level` must be in [0, {pyramid.n_levels}]; got {level}.")
     T, H, W = pyramid.shape
-    lab = jnp.arange(T * H * W, dtype=jnp.int32)
+    lab = np.arange(T * H * W, dtype=np.int32)
     for lv in pyramid.levels[:level]:
-        parent = jnp.take_along_axis(lv.P.cols, jnp.argmax(lv.P.vals, axis=1)[:, None],
-                                     axis=1)[:, 0]
-        lab = parent[lab]
-    return np.asarray(lab).reshape(T, H, W)
+        cols, vals = np.asarray(lv.P.cols), np.asarray(lv.P.vals)
+        lab = cols[np.arange(len(cols)), np.argmax(vals, axis=1)][lab]
+    return lab.reshape(T, H, W)
 
 
 def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:

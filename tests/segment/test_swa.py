@@ -73,9 +73,9 @@ def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
     P = _dense_P(lv)
-    W = dense_weights(lv.coarsened)
+    W = dense_weights(lv.coarsened, plain=True)
     exact, cut = galerkin(lv.coarsened, lv.P, lv.graph.n_nodes, alpha_intensity=0.0, drop=0.0)
-    Wc = dense_weights(exact)
+    Wc = dense_weights(exact, plain=True)
     assert np.allclose(Wc, P.T @ W @ P, atol=1e-10)
     assert np.allclose(np.asarray(cut), np.asarray(exact.degree()))
     L = np.diag(W.sum(1)) - W
