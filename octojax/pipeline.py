@@ -261,22 +261,40 @@ def load_recording(config: Config) -> Recording:
     return Recording(np.stack(videos), rig, float(fps), start)
 
 
-def load_silhouettes(config: Config, recording: Recording) -> np.ndarray:
-    """The silhouettes (V, T, H, W) of a config: masks from another tool when given."""
+def load_silhouettes(config: Config, recording: Recording, progress: Progress | None = None
+                     ) -> np.ndarray:
+    """The silhouettes (V, T, H, W) of a config: masks from another tool when given, else SWA
+    (§3.1) on each view's video from its annotation's level and clicks."""
     from octojax.io.masks import read_masks
 
-    if config.masks is None:
-        raise InputError(
-            f"{config.source}: SWA segmentation (paper §3.1) is not part of octojax yet; give "
-            "silhouettes made by another tool in [segmentation] masks = [...] (one folder of "
-            "PNG masks or one .npz per view).")
-    T = recording.videos.shape[1]
-    frames = (recording.start, recording.start + T)
-    masks = np.stack([read_masks(p, frames) for p in config.masks])
-    if masks.shape != recording.videos.shape:
-        raise InputError(f"the masks have shape {masks.shape[1:]} per view but the videos "
-                         f"{recording.videos.shape[1:]}; give one mask per video frame.")
-    return masks
+    V, T = recording.videos.shape[:2]
+    if config.masks is not None:
+        frames = (recording.start, recording.start + T)
+        masks = np.stack([read_masks(p, frames) for p in config.masks])
+        if masks.shape != recording.videos.shape:
+            raise InputError(f"the masks have shape {masks.shape[1:]} per view but the videos "
+                             f"{recording.videos.shape[1:]}; give one mask per video frame.")
+        return masks
+    from octojax.segment import segment_video, segmentation_params
+
+    params = segmentation_params(config.segmentation)
+    for v, note in enumerate(config.annotations):
+        if len(note.clicks) == 0:
+            raise InputError(
+                f"annotation[{v}] ({recording.rig.names[v]}): no clicks for the SWA "
+                "segmentation; add clicks = [[x, y, frame], ...] inside the arm, or give "
+                "silhouettes from another tool in [segmentation] masks = [...].")
+    # clicks outside the image or the frames stop here, before any pyramid is built
+    check_annotations(config.annotations, np.ones(recording.videos.shape, bool),
+                      recording.rig.names, recording.start)
+    out = []
+    for v, note in enumerate(config.annotations):
+        clicks = np.asarray(note.clicks, float) - [0.0, 0.0, recording.start]
+        seg = segment_video(recording.videos[v], clicks, note.level, params)
+        out.append(seg.masks)
+        if progress is not None:
+            progress("SWA segmentation", v + 1, V)
+    return np.stack(out)
 
 
 def run(config: Config, progress: Progress | None = None) -> Result:
@@ -285,7 +303,7 @@ def run(config: Config, progress: Progress | None = None) -> Result:
     with timer.stage("read"):
         recording = load_recording(config)
     with timer.stage("silhouettes"):
-        masks = load_silhouettes(config, recording)
+        masks = load_silhouettes(config, recording, progress)
     result = track(recording, list(config.annotations), masks,
                    PipelineParams.from_config(config), progress)
     before = timer.summary()

@@ -15,8 +15,11 @@ stage (defaults: the method's documented values). Paths are relative to the conf
     proximal_polygon = [[x, y], ...]    # where the base moves
     distal_polygon = [[x, y], ...]      # where the tip moves
 
-    [segmentation]
-    masks = ["masks_cam0/", "masks_cam1.npz"]  # silhouettes from another tool, one per view
+    [segmentation]   # SWA on the videos (§3.1), from each view's level and clicks:
+    scale = 0.5      # frames resized by this for the pyramid; window, overlap (frames);
+                     # alpha, beta, alpha_intensity, drop (SWAParams)
+    # or silhouettes from another tool, one per view (then no SWA):
+    # masks = ["masks_cam0/", "masks_cam1.npz"]
 
     [skeleton]       threshold, rtol, levels        (Poisson measure, §3.2.1)
     [backbone]       BackboneParams fields, temporal (ordered curves, §3.2.2)
@@ -62,6 +65,7 @@ class Config:
     frames: tuple[int, int] | None
     annotations: tuple[ViewAnnotation, ...]
     masks: tuple[Path, ...] | None = None
+    segmentation: dict[str, Any] = field(default_factory=dict)
     skeleton: dict[str, Any] = field(default_factory=dict)
     backbone: dict[str, Any] = field(default_factory=dict)
     temporal: bool = False
@@ -87,6 +91,7 @@ class Config:
         return plain(self)
 
 
+SEGMENTATION_KEYS = {"scale": float, "window": int, "overlap": int}
 SKELETON_KEYS = {"threshold": float, "rtol": float, "levels": int, "max_steps": int}
 TOP_KEYS = {"recording", "annotation", "segmentation", "skeleton", "backbone", "reconstruction"}
 
@@ -151,6 +156,7 @@ def _path_list(value, where: str, path: Path, base: Path) -> tuple[Path, ...]:
 def load_config(path: str | Path) -> Config:
     """Read and validate a run config (TOML). Raises :class:`InputError` naming the key."""
     from octojax.reconstruct import ReconstructionParams
+    from octojax.segment import SWAParams, segmentation_params
     from octojax.skeleton import BackboneParams
 
     path = Path(path)
@@ -213,11 +219,12 @@ def load_config(path: str | Path) -> Config:
             _points(t["proximal_polygon"], f"{where}.proximal_polygon", path, 2, 3),
             _points(t["distal_polygon"], f"{where}.distal_polygon", path, 2, 3)))
 
-    seg = doc.get("segmentation", {})
-    _check_keys(seg, {"masks"}, "[segmentation]", path)
+    seg = dict(doc.get("segmentation", {}))
+    seg_types = SEGMENTATION_KEYS | _stage_keys(SWAParams)
+    _check_keys(seg, seg_types | {"masks": list}, "[segmentation]", path)
     masks = None
     if "masks" in seg:
-        masks = _path_list(seg["masks"], "segmentation.masks", path, base)
+        masks = _path_list(seg.pop("masks"), "segmentation.masks", path, base)
         if len(masks) != len(videos):
             raise InputError(f"{path}: segmentation.masks has {len(masks)} entries for "
                              f"{len(videos)} videos; give one mask folder or npz per view.")
@@ -234,10 +241,13 @@ def load_config(path: str | Path) -> Config:
     rc = doc.get("reconstruction", {})
     _check_keys(rc, rc_types, "[reconstruction]", path)
     reconstruction = _typed(rc, rc_types, "reconstruction", path)
+    segmentation = _typed(seg, seg_types, "segmentation", path)
     try:  # the parameter classes check ranges
+        segmentation_params(segmentation)
         BackboneParams(**backbone)
         ReconstructionParams(**reconstruction)
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
     return Config(videos, base / rec["calibration"], None if fps is None else float(fps), frames,
-                  tuple(annotations), masks, skeleton, backbone, temporal, reconstruction, path)
+                  tuple(annotations), masks, segmentation, skeleton, backbone, temporal,
+                  reconstruction, path)

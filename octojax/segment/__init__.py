@@ -1,8 +1,8 @@
 """SWA segmentation of a video volume (paper §3.1): the finest voxel graph, coarsening by
 weighted aggregation, saliency, the segment pyramid, and silhouettes from clicks.
 
-Work in progress: the pyramid and clicked silhouettes are built and unit-tested; the
-automatic level choice, long-video windows and the accuracy benchmarks are not yet.
+:func:`segment_video` is the user-facing entry: a whole video's silhouettes from clicks,
+in overlapping time windows at a reduced scale.
 """
 
 from octojax.segment.coarsen import (
@@ -23,6 +23,12 @@ from octojax.segment.pyramid import (
     labels,
     silhouettes,
 )
+from octojax.segment.video import (
+    SegmentationParams,
+    VideoSegmentation,
+    segment_video,
+    segmentation_params,
+)
 
 __all__ = [
     "FEATURES",
@@ -31,6 +37,8 @@ __all__ = [
     "Level",
     "Pyramid",
     "SWAParams",
+    "SegmentationParams",
+    "VideoSegmentation",
     "auto_level",
     "build_pyramid",
     "dense_weights",
@@ -39,6 +47,8 @@ __all__ = [
     "labels",
     "normalized_saliency",
     "saliency",
+    "segment_video",
+    "segmentation_params",
     "select_seeds",
     "silhouettes",
     "voxel_graph",

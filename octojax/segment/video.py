@@ -1,0 +1,164 @@
+"""Silhouettes of a whole video from one user choice (paper §3.1, user action 1).
+
+:func:`segment_video` builds the SWA pyramid of a (T, H, W) video — at a reduced spatial
+``scale``, and in overlapping time windows so memory does not grow with T — and returns the
+union of the segments containing the user's clicks, resized back to the video's pixels.
+
+Windows are segmented one after another, starting from the window holding the first click and
+moving away from it in both directions. Labels stay consistent across windows *(ours)*: in a
+window, the chosen segments are those containing a click of that window plus those lying at
+least half inside the neighbouring window's silhouette over the frames the two share.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from octojax.errors import InputError
+from octojax.segment.pyramid import Pyramid, SWAParams, auto_level, build_pyramid, labels
+
+
+@dataclass(frozen=True)
+class SegmentationParams:
+    """scale : the pyramid is built on frames resized by this factor (0 < scale ≤ 1; the
+    cost grows as scale²); window : frames per pyramid (0: the whole video in one);
+    overlap : frames shared by consecutive windows; swa : the coarsening parameters."""
+
+    scale: float = 0.5
+    window: int = 20
+    overlap: int = 4
+    swa: SWAParams = field(default_factory=SWAParams)
+
+    def __post_init__(self):
+        if not 0 < self.scale <= 1:
+            raise InputError(f"segmentation scale must be in (0, 1]; got {self.scale}.")
+        if self.window and not 0 <= self.overlap < self.window:
+            raise InputError(f"segmentation overlap must be in [0, window = {self.window}); "
+                             f"got {self.overlap}.")
+
+
+def segmentation_params(table: dict) -> SegmentationParams:
+    """SegmentationParams from a flat table (the config's [segmentation]: scale, window,
+    overlap and any SWAParams field)."""
+    own = {k: v for k, v in table.items() if k in ("scale", "window", "overlap")}
+    return SegmentationParams(**own, swa=SWAParams(**{k: v for k, v in table.items()
+                                                      if k not in own}))
+
+
+@dataclass
+class VideoSegmentation:
+    """masks (T, H, W) bool; windows : the [start, stop) frames of each pyramid; levels :
+    the pyramid level used in each; n_segments : the segments chosen in each."""
+
+    masks: np.ndarray
+    levels: list[int]
+    windows: list[tuple[int, int]]
+    n_segments: list[int]
+
+
+def _windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
+    if not window or window >= T:
+        return [(0, T)]
+    step = window - overlap
+    starts = list(range(0, max(T - window, 0) + 1, step))
+    if starts[-1] + window < T:
+        starts.append(T - window)
+    return [(a, a + window) for a in starts]
+
+
+def _resize(frames: np.ndarray, size: tuple[int, int], interpolation) -> np.ndarray:
+    """(T, h, w) frames → (T, H, W) with size = (W, H)."""
+    return np.stack([cv2.resize(f, size, interpolation=interpolation) for f in frames])
+
+
+def segment_video(video, clicks, level: int | str = "auto",
+                  params: SegmentationParams | None = None, progress=None
+                  ) -> VideoSegmentation:
+    """The silhouettes of a (T, H, W) grayscale video in [0, 1] from clicks (K, 3) = (x, y,
+    frame) inside the arm, at pyramid ``level`` (an integer ≥ 1, or ``"auto"``:
+    :func:`~octojax.segment.auto_level`) in the windows holding clicks; in the others, at the
+    level whose segments best continue the neighbouring window's silhouette."""
+    params = SegmentationParams() if params is None else params
+    video = np.asarray(video, np.float32)
+    if video.ndim != 3:
+        raise InputError(f"`video` must have shape (T, H, W); got {video.shape}.")
+    T, H, W = video.shape
+    clicks = np.asarray(clicks, float).reshape(-1, 3)
+    if len(clicks) == 0:
+        raise InputError("no clicks: click at least one point inside the arm (x, y, frame).")
+    if np.any((clicks[:, 0] < 0) | (clicks[:, 0] > W - 1) | (clicks[:, 1] < 0)
+              | (clicks[:, 1] > H - 1) | (clicks[:, 2] < 0) | (clicks[:, 2] > T - 1)):
+        raise InputError(f"a click lies outside the {W}×{H} video of {T} frames: "
+                         f"{clicks.tolist()}.")
+    w, h = max(round(W * params.scale), 2), max(round(H * params.scale), 2)
+    small = _resize(video, (w, h), cv2.INTER_AREA) if (w, h) != (W, H) else video
+    sx, sy = (w - 1) / max(W - 1, 1), (h - 1) / max(H - 1, 1)
+    windows = _windows(T, params.window, params.overlap)
+    first = int(np.min(np.round(clicks[:, 2])))
+    k0 = next(k for k, (a, b) in enumerate(windows) if a <= first < b)
+    order = list(range(k0, len(windows))) + list(range(k0 - 1, -1, -1))
+    soft = np.zeros((T, h, w), bool)  # the chosen segments, per frame, at the small size
+    done = np.zeros(T, bool)
+    levels, n_segments = [0] * len(windows), [0] * len(windows)
+    for step, k in enumerate(order):
+        a, b = windows[k]
+        pyr = build_pyramid(small[a:b], params.swa)
+        if pyr.n_levels == 0:
+            raise InputError(f"frames {a}–{b} do not coarsen (too small or without "
+                             "structure); segment a larger video or lower the scale less.")
+        inside = (clicks[:, 2] >= a) & (clicks[:, 2] < b)
+        local = np.stack([clicks[inside, 0] * sx, clicks[inside, 1] * sy,
+                          clicks[inside, 2] - a], axis=1)
+        known = done[a:b]
+        if inside.any():
+            s = auto_level(pyr, local) if level == "auto" else min(int(level), pyr.n_levels)
+            ids = _clicked(labels(pyr, s), local) | (
+                _carried(labels(pyr, s), soft[a:b], known) if known.any() else set())
+        else:
+            s, ids = _best_carried(pyr, soft[a:b], known)
+        lab = labels(pyr, s)
+        soft[a:b][~known] = np.isin(lab, sorted(ids))[~known]
+        done[a:b] = True
+        levels[k], n_segments[k] = s, len(ids)
+        if progress is not None:
+            progress("segmentation windows", step + 1, len(windows))
+    masks = (_resize(soft.astype(np.float32), (W, H), cv2.INTER_LINEAR) > 0.5
+             if (w, h) != (W, H) else soft)
+    return VideoSegmentation(masks, levels, windows, n_segments)
+
+
+def _clicked(lab: np.ndarray, clicks: np.ndarray) -> set[int]:
+    xi, yi, fi = (np.round(clicks[:, c]).astype(int) for c in range(3))
+    return set(lab[fi, yi, xi].tolist())
+
+
+def _carried(lab: np.ndarray, previous: np.ndarray, known: np.ndarray) -> set[int]:
+    """Segments lying at least half inside the ``previous`` silhouette over the ``known``
+    frames (those a neighbouring window already segmented)."""
+    seen = lab[known].ravel()
+    share = np.bincount(seen, previous[known].ravel()) / np.maximum(np.bincount(seen), 1)
+    return set(np.nonzero(share >= 0.5)[0].tolist())
+
+
+def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray
+                  ) -> tuple[int, set[int]]:
+    """A window without clicks: the coarsest level whose carried segments match the
+    neighbour's silhouette over the shared frames nearly as well (IoU ≥ 0.8 × the best) as
+    any level's — fine levels match the shared frames closely but barely reach the new ones."""
+    found = []
+    for s in range(1, pyr.n_levels + 1):
+        lab = labels(pyr, s)
+        ids = _carried(lab, previous, known)
+        if ids:
+            sil = np.isin(lab[known], sorted(ids))
+            iou = (sil & previous[known]).sum() / max((sil | previous[known]).sum(), 1)
+            found.append((iou, s, ids))
+    if not found:
+        raise InputError("a window without clicks has no segment inside the neighbouring "
+                         "window's silhouette; add a click in it, or use longer windows.")
+    best = max(iou for iou, _, _ in found)
+    _, s, ids = max((f for f in found if f[0] >= 0.8 * best), key=lambda f: f[1])
+    return s, ids
