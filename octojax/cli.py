@@ -1,6 +1,7 @@
 """The ``octojax`` command line.
 
 ``octojax demo``                      render a synthetic recording, track it, print its accuracy
+``octojax segment CONFIG --out DIR``  SWA silhouettes of a config's videos + pyramid pictures
 ``octojax track CONFIG --out DIR``    3D backbones of a recording described by a TOML config
 ``octojax evaluate DIR --truth FILE`` accuracy of a result against a ground truth (.npz)
 ``octojax synth OUTDIR``              render a synthetic recording with ground truth
@@ -65,13 +66,13 @@ class _Progress:
     """Per-stage progress on stderr: ``[2D backbones] 1/2``."""
 
     def __init__(self):
-        self.t0 = None
+        self.t0, self.stage = None, None
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         import time
 
-        if done == 0:
-            self.t0 = time.perf_counter()
+        if done == 0 or stage != self.stage:
+            self.t0, self.stage = time.perf_counter(), stage
         bar = "#" * int(20 * done / max(total, 1))
         end = "\n" if done >= total else ""
         took = f" {time.perf_counter() - self.t0:.1f} s" if done >= total else ""
@@ -138,6 +139,38 @@ def cmd_track(args) -> int:
         print(f"  … {len(bad) - 10} more in run.json")
     _print_timings(result.timings)
     print("\nwrote:\n  " + "\n  ".join(str(p) for p in files.values()))
+    return 0
+
+
+def cmd_segment(args) -> int:
+    import cv2
+
+    from octojax.io import write_npz
+    from octojax.io.config import load_config
+    from octojax.pipeline import load_recording, segment_views
+    from octojax.viz import pyramid_figure
+
+    config = load_config(args.config)
+    recording = load_recording(config)
+    segs = segment_views(config, recording, _Progress())
+    args.out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, seg in zip(recording.rig.names, segs, strict=True):
+        pyr = seg.pyramid
+        lv = seg.levels[seg.first]
+        levels = [s for s in (lv - 1, lv, lv + 1) if 1 <= s <= pyr.n_levels]
+        T = pyr.shape[0]
+        img = pyramid_figure(pyr, levels, sorted({0, T // 2, T - 1}), clicks=seg.clicks)
+        cv2.imwrite(str(args.out / f"pyramid_{name}.png"), img)
+        write_npz(args.out / f"masks_{name}.npz", masks=seg.masks)
+        written += [args.out / f"pyramid_{name}.png", args.out / f"masks_{name}.npz"]
+        print(f"{name}: levels {seg.levels} in windows {seg.windows}, "
+              f"{seg.n_segments} segments chosen, silhouettes in "
+              f"{100 * seg.masks.any(axis=(1, 2)).mean():.0f}% of frames")
+    print("\nwrote:\n  " + "\n  ".join(str(p) for p in written))
+    print("to track with these silhouettes, set in the config:\n  [segmentation]\n  masks = ["
+          + ", ".join(f'"{(args.out / f"masks_{n}.npz").resolve()}"' for n in recording.rig.names)
+          + "]")
     return 0
 
 
@@ -255,6 +288,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("config", type=Path, help="the run's TOML config")
     tr.add_argument("--out", type=Path, required=True, help="output folder")
     tr.set_defaults(func=cmd_track)
+
+    sg = sub.add_parser("segment", help="SWA silhouettes of a config's videos, and pictures "
+                        "of each view's pyramid for choosing the level")
+    sg.add_argument("config", type=Path, help="the run's TOML config (clicks, level)")
+    sg.add_argument("--out", type=Path, required=True, help="output folder")
+    sg.set_defaults(func=cmd_segment)
 
     ev = sub.add_parser("evaluate", help="accuracy of a result folder against a ground truth")
     ev.add_argument("result", type=Path, help="an `octojax track --out` folder")

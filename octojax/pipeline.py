@@ -267,14 +267,21 @@ def load_silhouettes(config: Config, recording: Recording, progress: Progress | 
     (§3.1) on each view's video from its annotation's level and clicks."""
     from octojax.io.masks import read_masks
 
-    V, T = recording.videos.shape[:2]
     if config.masks is not None:
-        frames = (recording.start, recording.start + T)
-        masks = np.stack([read_masks(p, frames) for p in config.masks])
+        T = recording.videos.shape[1]
+        masks = np.stack([read_masks(p, (recording.start, recording.start + T))
+                          for p in config.masks])
         if masks.shape != recording.videos.shape:
             raise InputError(f"the masks have shape {masks.shape[1:]} per view but the videos "
                              f"{recording.videos.shape[1:]}; give one mask per video frame.")
         return masks
+    return np.stack([seg.masks for seg in segment_views(config, recording, progress)])
+
+
+def segment_views(config: Config, recording: Recording, progress: Progress | None = None
+                  ) -> list:
+    """SWA (§3.1) on each view's video from its annotation's level and clicks: one
+    :class:`~octojax.segment.VideoSegmentation` per view."""
     from octojax.segment import segment_video, segmentation_params
 
     params = segmentation_params(config.segmentation)
@@ -288,13 +295,14 @@ def load_silhouettes(config: Config, recording: Recording, progress: Progress | 
     check_annotations(config.annotations, np.ones(recording.videos.shape, bool),
                       recording.rig.names, recording.start)
     out = []
+    if progress is not None:
+        progress("SWA segmentation", 0, len(config.annotations))
     for v, note in enumerate(config.annotations):
         clicks = np.asarray(note.clicks, float) - [0.0, 0.0, recording.start]
-        seg = segment_video(recording.videos[v], clicks, note.level, params)
-        out.append(seg.masks)
+        out.append(segment_video(recording.videos[v], clicks, note.level, params))
         if progress is not None:
-            progress("SWA segmentation", v + 1, V)
-    return np.stack(out)
+            progress("SWA segmentation", v + 1, len(config.annotations))
+    return out
 
 
 def run(config: Config, progress: Progress | None = None) -> Result:

@@ -134,3 +134,22 @@ def test_an_empty_silhouette_is_flagged_and_the_run_goes_on(demo, tmp_path):
     assert np.isfinite(result.points3d[[0, 1, 3]]).all()
     recording = load_recording(config)
     assert load_silhouettes(config, recording).shape == recording.videos.shape
+
+
+def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path, capsys):
+    """`octojax segment`: SWA from the config's clicks (here at a quarter of the size)."""
+    def swa(doc, scene):
+        doc["segmentation"].remove("masks")
+        doc["segmentation"]["scale"] = 0.25
+
+    cfg = _edit(demo, tmp_path, swa)
+    assert main(["segment", str(cfg), "--out", str(tmp_path / "seg")]) == 0
+    assert "masks = [" in capsys.readouterr().out
+    config = load_config(cfg)
+    for v, name in enumerate(("cam0", "cam1")):
+        masks = read_npz(tmp_path / "seg" / f"masks_{name}.npz")["masks"]
+        assert masks.shape == (4, 480, 640) and masks.any(axis=(1, 2))[0]
+        for x, y, f in config.annotations[v].clicks:  # the clicked segment is in the silhouette
+            assert masks[int(f), int(round(y)), int(round(x))]
+        picture = (tmp_path / "seg" / f"pyramid_{name}.png").read_bytes()
+        assert picture.startswith(b"\x89PNG")

@@ -68,8 +68,11 @@ class Level:
 
 @dataclass
 class Pyramid:
+    """The levels above the voxels of a (T, H, W) ``volume`` (kept, for pictures)."""
+
     shape: tuple[int, int, int]
     levels: list[Level] = field(default_factory=list)
+    volume: np.ndarray | None = None
 
     @property
     def n_levels(self) -> int:
@@ -86,7 +89,7 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         raise InputError(f"`volume` must have shape (T, H, W); got {volume.shape}.")
     g = voxel_graph(volume, params.alpha)
     n = g.n_nodes
-    pyr = Pyramid(tuple(volume.shape))
+    pyr = Pyramid(tuple(volume.shape), volume=np.asarray(volume))
     for s in range(1, params.max_levels + 1):
         seeds = select_seeds(g, params.beta)
         nc, capacity = seed_counts(g, seeds)

@@ -51,12 +51,17 @@ def segmentation_params(table: dict) -> SegmentationParams:
 @dataclass
 class VideoSegmentation:
     """masks (T, H, W) bool; windows : the [start, stop) frames of each pyramid; levels :
-    the pyramid level used in each; n_segments : the segments chosen in each."""
+    the pyramid level used in each; n_segments : the segments chosen in each; pyramid : the
+    pyramid of the first window segmented (the one holding the first click), at the reduced
+    scale, and ``clicks`` in its pixels and frames — for :func:`octojax.viz.pyramid_figure`."""
 
     masks: np.ndarray
     levels: list[int]
     windows: list[tuple[int, int]]
     n_segments: list[int]
+    first: int
+    pyramid: Pyramid
+    clicks: np.ndarray
 
 
 def _windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
@@ -123,11 +128,14 @@ def segment_video(video, clicks, level: int | str = "auto",
         soft[a:b][~known] = np.isin(lab, sorted(ids))[~known]
         done[a:b] = True
         levels[k], n_segments[k] = s, len(ids)
+        if step == 0:
+            first_pyramid, first_clicks = pyr, local
         if progress is not None:
             progress("segmentation windows", step + 1, len(windows))
     masks = (_resize(soft.astype(np.float32), (W, H), cv2.INTER_LINEAR) > 0.5
              if (w, h) != (W, H) else soft)
-    return VideoSegmentation(masks, levels, windows, n_segments)
+    return VideoSegmentation(masks, levels, windows, n_segments, k0, first_pyramid,
+                             first_clicks)
 
 
 def _clicked(lab: np.ndarray, clicks: np.ndarray) -> set[int]:
