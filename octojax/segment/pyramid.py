@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array
 
 from octojax.errors import InputError
 from octojax.segment.coarsen import (
@@ -52,17 +51,19 @@ class SWAParams:
 
 @dataclass
 class Level:
-    """One level s ≥ 1: the interpolation P from level s − 1; the coarse graph (its couplings
-    re-weighted and sparsified, as the next level coarsens it; volumes, features and internal
-    couplings of the aggregates); each aggregate's cut before re-weighting; the real node
-    count; the saliency Γ (padded entries +inf); ``coarsened``: the graph of level s − 1 the
-    seeds were chosen on (kept when asked, for checks)."""
+    """One level s ≥ 1: the interpolation P from level s − 1 (padded rows); ``parent`` (N_{s−1},)
+    each node's strongest aggregate (the hard labels' step); the real node count; per
+    aggregate (padded to the level's size) its saliency Γ (padded entries +inf) and volume.
+    Kept only when asked, for checks: ``graph``, the coarse graph (couplings re-weighted and
+    sparsified, as the next level coarsens it), and ``coarsened``, the graph of level s − 1
+    the seeds were chosen on."""
 
     P: Interpolation
-    graph: Graph
-    cut: Array
+    parent: np.ndarray
     n: int
     gamma: np.ndarray
+    volume: np.ndarray
+    graph: Graph | None = None
     coarsened: Graph | None = None
 
 
@@ -97,7 +98,10 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
             break
         P = interpolation(g, seeds, bucket(capacity, 16), params.sparsify)
         coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop)
-        pyr.levels.append(Level(P, coarse, cut, nc, np.asarray(saliency(coarse, cut)),
+        cols, vals = np.asarray(P.cols), np.asarray(P.vals)
+        parent = cols[np.arange(len(cols)), np.argmax(vals, axis=1)]
+        pyr.levels.append(Level(P, parent, nc, np.asarray(saliency(coarse, cut)),
+                                np.asarray(coarse.volume), coarse if keep_graphs else None,
                                 g if keep_graphs else None))
         if progress is not None:
             progress("SWA levels", s, params.max_levels)
@@ -112,8 +116,7 @@ def labels(pyramid: Pyramid, level: int) -> np.ndarray:
     T, H, W = pyramid.shape
     lab = np.arange(T * H * W, dtype=np.int32)
     for lv in pyramid.levels[:level]:
-        cols, vals = np.asarray(lv.P.cols), np.asarray(lv.P.vals)
-        lab = cols[np.arange(len(cols)), np.argmax(vals, axis=1)][lab]
+        lab = lv.parent[lab]
     return lab.reshape(T, H, W)
 
 
@@ -133,19 +136,15 @@ def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
 
 def auto_level(pyramid: Pyramid, clicks) -> int:
     """``level = "auto"``: the level at which the clicked segments are most salient — the
-    lowest mean scale-normalised saliency Γ·V^(1/3) (:func:`normalized_saliency`) of the
+    lowest mean scale-normalised saliency Γ·V^(1/3) (as :func:`normalized_saliency`) of the
     segments containing the clicks. Finer levels cut the arm into pieces joined by strong
     couplings (high Γ); coarser ones merge it with the background across its weak boundary
     (Γ rises again). Fails when the arm's boundary is weaker than its internal texture."""
-    from octojax.segment.coarsen import normalized_saliency
-
-    clicks = np.asarray(clicks, float).reshape(-1, 3)
+    T, H, W = pyramid.shape
+    clicks = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int)
+    ids = (clicks[:, 2] * H + clicks[:, 1]) * W + clicks[:, 0]  # the clicked voxels, traced up
     scores = []
-    for s in range(1, pyramid.n_levels + 1):
-        lab = labels(pyramid, s)
-        ids = lab[np.round(clicks[:, 2]).astype(int), np.round(clicks[:, 1]).astype(int),
-                  np.round(clicks[:, 0]).astype(int)]
-        lv = pyramid.levels[s - 1]
-        g = np.asarray(normalized_saliency(lv.graph, lv.cut))
-        scores.append(float(np.mean(g[ids])))
+    for lv in pyramid.levels:
+        ids = lv.parent[ids]
+        scores.append(float(np.mean(lv.gamma[ids] * np.cbrt(np.maximum(lv.volume[ids], 0)))))
     return int(np.argmin(scores)) + 1
