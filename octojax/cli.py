@@ -114,7 +114,7 @@ def cmd_demo(args) -> int:
              args.preset, args.difficulty, args.frames, args.seed)
     report = run_demo(args.out, args.preset, args.difficulty, args.seed, args.frames,
                       progress=_Progress())
-    print("silhouettes: the renderer's masks (SWA segmentation is not built yet)")
+    print("silhouettes: the renderer's masks (SWA is not accurate enough on rendered arms yet)")
     _print_evaluation(report, ("cam0", "cam1"))
     _print_timings(report["timings"])
     print("\nwrote:\n  " + "\n  ".join(report["files"]))

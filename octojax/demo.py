@@ -69,7 +69,8 @@ def run_demo(out_dir: str | Path, preset: str = "reach", difficulty: str = "medi
     cfg_path = files["config"]
     doc = tomlkit.parse(cfg_path.read_text())
     seg = tomlkit.table()
-    seg.add(tomlkit.comment("the renderer's silhouettes, standing in for SWA (not built yet)"))
+    seg.add(tomlkit.comment("the renderer's silhouettes, standing in for SWA (without masks, SWA"
+                            " runs from the clicks)"))
     seg.add("masks", masks)
     doc.add("segmentation", seg)
     cfg_path.write_text(tomlkit.dumps(doc))

@@ -3,7 +3,7 @@ backbone for every frame.
 
 Stages, each one batched call over all views and frames:
 
-1. silhouettes (V, T, H, W): SWA segmentation (§3.1, not built yet) or masks from another tool;
+1. silhouettes (V, T, H, W): SWA segmentation (§3.1, from the clicks) or masks from another tool;
 2. skeletal points: Poisson solve + curvature measure (§3.2.1), all frames of all views at once;
 3. 2D backbones (§3.2.2): one ``vmap`` over frames per view (each view has its own polygons;
    a loop over the V views was 13 % faster than a ``vmap`` over them on a 2-core CPU, with
@@ -292,7 +292,7 @@ def segment_views(config: Config, recording: Recording, progress: Progress | Non
                 "segmentation; add clicks = [[x, y, frame], ...] inside the arm, or give "
                 "silhouettes from another tool in [segmentation] masks = [...].")
     # clicks outside the image or the frames stop here, before any pyramid is built
-    check_annotations(config.annotations, np.ones(recording.videos.shape, bool),
+    check_annotations(config.annotations, np.broadcast_to(True, recording.videos.shape),
                       recording.rig.names, recording.start)
     out = []
     if progress is not None:
