@@ -110,6 +110,7 @@ def _short_video(doc, scene):
     (lambda d, s: (d.remove("segmentation"), d["annotation"][1].remove("clicks")),
      "annotation[1] (cam1): no clicks for the SWA segmentation"),
     (lambda d, s: d["segmentation"].__setitem__("scale", 2.0), "scale must be in (0, 1]"),
+    (lambda d, s: d["annotation"][0].__setitem__("level", 0), "pyramid level ≥ 1"),
     (lambda d, s: d["segmentation"].__setitem__("sclae", 0.5), "sclae"),
 ])
 def test_user_mistakes_stop_with_one_message(demo, tmp_path, change, message, capsys):

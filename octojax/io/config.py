@@ -209,8 +209,8 @@ def load_config(path: str | Path) -> Config:
                 raise InputError(f"{path}: {where} needs `{key}`.")
         level = t.get("level", "auto")
         if not (level == "auto" or (isinstance(level, int) and not isinstance(level, bool)
-                                    and level >= 0)):
-            raise InputError(f"{path}: {where}.level must be \"auto\" or a level ≥ 0; got "
+                                    and level >= 1)):
+            raise InputError(f"{path}: {where}.level must be \"auto\" or a pyramid level ≥ 1; got "
                              f"{level!r}.")
         clicks = (_points(t["clicks"], f"{where}.clicks", path, 3, 1) if "clicks" in t
                   else np.zeros((0, 3)))
