@@ -120,11 +120,11 @@ def segment_video(video, clicks, level: int | str = "auto",
         known = done[a:b]
         if inside.any():
             s = auto_level(pyr, local) if level == "auto" else min(int(level), pyr.n_levels)
-            ids = _clicked(labels(pyr, s), local) | (
-                _carried(labels(pyr, s), soft[a:b], known) if known.any() else set())
+            lab = labels(pyr, s)
+            ids = _clicked(lab, local) | (_carried(lab, soft[a:b], known) if known.any()
+                                          else set())
         else:
-            s, ids = _best_carried(pyr, soft[a:b], known)
-        lab = labels(pyr, s)
+            s, ids, lab = _best_carried(pyr, soft[a:b], known)
         soft[a:b][~known] = np.isin(lab, sorted(ids))[~known]
         done[a:b] = True
         levels[k], n_segments[k] = s, len(ids)
@@ -152,10 +152,11 @@ def _carried(lab: np.ndarray, previous: np.ndarray, known: np.ndarray) -> set[in
 
 
 def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray
-                  ) -> tuple[int, set[int]]:
+                  ) -> tuple[int, set[int], np.ndarray]:
     """A window without clicks: the coarsest level whose carried segments match the
     neighbour's silhouette over the shared frames nearly as well (IoU ≥ 0.8 × the best) as
-    any level's — fine levels match the shared frames closely but barely reach the new ones."""
+    any level's — fine levels match the shared frames closely but barely reach the new ones.
+    Returns the level, the segment ids and the level's labels."""
     found = []
     for s in range(1, pyr.n_levels + 1):
         lab = labels(pyr, s)
@@ -163,10 +164,10 @@ def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray
         if ids:
             sil = np.isin(lab[known], sorted(ids))
             iou = (sil & previous[known]).sum() / max((sil | previous[known]).sum(), 1)
-            found.append((iou, s, ids))
+            found.append((iou, s, ids, lab))
     if not found:
         raise InputError("a window without clicks has no segment inside the neighbouring "
                          "window's silhouette; add a click in it, or use longer windows.")
-    best = max(iou for iou, _, _ in found)
-    _, s, ids = max((f for f in found if f[0] >= 0.8 * best), key=lambda f: f[1])
-    return s, ids
+    best = max(f[0] for f in found)
+    _, s, ids, lab = max((f for f in found if f[0] >= 0.8 * best), key=lambda f: f[1])
+    return s, ids, lab
