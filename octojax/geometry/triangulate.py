@@ -25,6 +25,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from octojax.errors import InputError
@@ -72,29 +73,28 @@ def _adjugate_sym4(m):
     ]
 
 
-def _unit(v):
-    n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]
-    inv = jax.lax.rsqrt(jnp.where(n2 < _TINY, 1.0, n2))
-    return [c * inv for c in v]
-
-
 def _smallest_eigenvector_psd4(m, num_iter: int = 2):
-    """Unit eigenvector of the smallest eigenvalue of symmetric PSD 4×4 matrices.
+    """Unit eigenvector (..., 4) of the smallest eigenvalue of symmetric PSD matrices (..., 4, 4).
 
-    ``m[i][j]`` are (...) arrays; returns four (...) arrays. The adjugate's column with the
-    largest diagonal entry starts ``num_iter`` multiplications by the adjugate.
+    The adjugate's column with the largest diagonal entry starts ``num_iter`` multiplications
+    by the adjugate. The optimisation barriers keep XLA from fusing the adjugate into one
+    elementwise expression with what builds ``m``: fused, every shared term is recomputed
+    per use, and a jvp through triangulation ran ~800× slower than the values (0.27 s for
+    60 points; the calibration refinement differentiates through it).
     """
-    adj = _adjugate_sym4(m)
-    best = jnp.argmax(jnp.stack([adj[j][j] for j in range(4)], axis=-1), axis=-1)
-    v = [
-        jnp.where(best == 0, adj[i][0],
-                  jnp.where(best == 1, adj[i][1], jnp.where(best == 2, adj[i][2], adj[i][3])))
-        for i in range(4)
-    ]
-    v = _unit(v)
+    m = lax.optimization_barrier(m)
+    adj = _adjugate_sym4([[m[..., i, j] for j in range(4)] for i in range(4)])
+    adj = lax.optimization_barrier(jnp.stack([jnp.stack(row, -1) for row in adj], -2))
+    best = jnp.argmax(jnp.diagonal(adj, axis1=-2, axis2=-1), axis=-1)
+    v = _unit(jnp.take_along_axis(adj, best[..., None, None], axis=-1)[..., 0])
     for _ in range(num_iter):
-        v = _unit([sum(adj[i][j] * v[j] for j in range(4)) for i in range(4)])
+        v = _unit(jnp.einsum("...ij,...j->...i", adj, lax.optimization_barrier(v)))
     return v
+
+
+def _unit(v):
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    return v * lax.rsqrt(jnp.where(n2 < _TINY, 1.0, n2))
 
 
 def _conditioners(P):
@@ -201,12 +201,11 @@ def _triangulate(P, x, valid, normalize):
     for i in range(4):
         for j in range(i):
             m[i][j] = m[j][i]
-    Xh = _smallest_eigenvector_psd4(m)
+    Xh = _smallest_eigenvector_psd4(jnp.stack([jnp.stack(row, -1) for row in m], -2))
     if normalize:
-        Xh = [sum(S[i, j] * Xh[j] for j in range(4)) for i in range(4)]
-    h = Xh[3]
-    h = jnp.where(jnp.abs(h) < _TINY, _TINY, h)
-    X = jnp.stack([Xh[0] / h, Xh[1] / h, Xh[2] / h], axis=-1)
+        Xh = jnp.einsum("ij,...j->...i", S, Xh)
+    h = Xh[..., 3:]
+    X = Xh[..., :3] / jnp.where(jnp.abs(h) < _TINY, _TINY, h)
     enough = jnp.sum(valid, axis=-1) >= 2
     return jnp.where(enough[..., None], X, jnp.nan)
 
