@@ -3,6 +3,8 @@
 ``octojax demo``                      render a synthetic recording, track it, print its accuracy
 ``octojax segment CONFIG --out DIR``  SWA silhouettes of a config's videos + pyramid pictures
 ``octojax track CONFIG --out DIR``    3D backbones of a recording described by a TOML config
+``octojax batch DATASET --out DIR``   ``track`` on every recording of a folder or manifest CSV
+``octojax refine CONFIG --out DIR``   refine a config's calibration from its tracked backbones
 ``octojax evaluate DIR --truth FILE`` accuracy of a result against a ground truth (.npz)
 ``octojax synth OUTDIR``              render a synthetic recording with ground truth
 ``octojax calibrate checkerboard``    a rig from checkerboard images (one image list per camera)
@@ -122,13 +124,9 @@ def cmd_demo(args) -> int:
 
 
 def cmd_track(args) -> int:
-    from octojax.io.config import load_config
-    from octojax.io.results import write_result
-    from octojax.pipeline import run
+    from octojax.pipeline import track_config
 
-    config = load_config(args.config)
-    result = run(config, _Progress())
-    files = write_result(result, args.out, config.to_dict())
+    result, files = track_config(args.config, args.out, _Progress())
     n = len(result.frame)
     print(f"3D backbones in {int(result.valid_frames.sum())}/{n} frames")
     bad = [(int(result.frame[t]), "; ".join(result.reasons[t])) for t in range(n)
@@ -139,6 +137,91 @@ def cmd_track(args) -> int:
         print(f"  … {len(bad) - 10} more in run.json")
     _print_timings(result.timings)
     print("\nwrote:\n  " + "\n  ".join(str(p) for p in files.values()))
+    return 0
+
+
+def cmd_batch(args) -> int:
+    from octojax.batch import find_recordings, run_batch, slurm_cluster
+
+    def on_record(rec) -> None:
+        took = f" in {rec.wall_s:.1f} s" if rec.status != "skipped" and rec.wall_s else ""
+        why = f": {rec.error}" if rec.error else ""
+        print(f"\r{rec.name}: {rec.status}{took}{why}".ljust(50), file=sys.stderr, flush=True)
+
+    scheduler, cluster = args.scheduler, None
+    if args.slurm:
+        find_recordings(args.dataset)  # a mistake in the dataset stops before any job starts
+        log.info("starting %d SLURM job(s) of %d cores, %s, %s", args.jobs, args.slurm_cores,
+                 args.slurm_memory, args.slurm_walltime)
+        cluster = scheduler = slurm_cluster(
+            jobs=args.jobs, cores=args.slurm_cores, memory=args.slurm_memory,
+            walltime=args.slurm_walltime, queue=args.slurm_queue, account=args.slurm_account,
+            job_extra=tuple(args.slurm_extra or ()))
+    try:
+        records = run_batch(args.dataset, args.out, scheduler=scheduler, workers=args.workers,
+                            force=args.force, progress=_Progress(), on_record=on_record)
+    finally:
+        if cluster is not None:
+            cluster.close()
+    rows = [(r.name, r.status,
+             "-" if r.frames is None else f"{r.valid_frames}/{r.frames}",
+             f"{r.accuracy['median_3d_mm']:.2f}" if "median_3d_mm" in r.accuracy else "-",
+             "-" if r.wall_s is None else f"{r.wall_s:.1f}") for r in records]
+    print()
+    _print_table(rows, ("recording", "status", "valid frames", "3D median (mm)", "wall (s)"))
+    counts = {s: sum(r.status == s for r in records) for s in ("ok", "skipped", "failed")}
+    print(f"\n{counts['ok']} tracked, {counts['skipped']} skipped (already complete; --force "
+          f"reruns them), {counts['failed']} failed")
+    print(f"wrote {args.out / 'summary.csv'}")
+    return 1 if counts["failed"] else 0
+
+
+def cmd_refine(args) -> int:
+    import json
+
+    import jax
+    import numpy as np
+
+    from octojax.io import write_calibration
+    from octojax.io.config import load_config
+    from octojax.pipeline import PipelineParams, load_recording, load_silhouettes, track
+    from octojax.refine import refine_rig
+
+    jax.config.update("jax_enable_x64", True)  # LM on camera parameters wants float64
+    config = load_config(args.config)
+    recording = load_recording(config)
+    progress = _Progress()
+    masks = load_silhouettes(config, recording, progress)
+    params = PipelineParams.from_config(config)
+    result = track(recording, list(config.annotations), masks, params, progress)
+    progress("refining the cameras", 0, 1)
+    fit = refine_rig(recording.rig, result.points2d, result.valid2d, known_length=args.length,
+                     params=params.reconstruction, max_steps=args.max_steps)
+    progress("refining the cameras", 1, 1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = write_calibration(fit.rig, args.out / "calibration_refined.toml")
+    before, after = recording.rig.cameras, fit.rig.cameras
+    changes = {
+        name: {"focal_%": (100 * (np.asarray(after.focal[v]) / np.asarray(before.focal[v]) - 1)
+                           ).tolist(),
+               "principal_px": np.asarray(after.principal[v] - before.principal[v]).tolist(),
+               "centre_mm": float(np.linalg.norm(np.asarray(after.center[v] - before.center[v])))}
+        for v, name in enumerate(recording.rig.names)}
+    report = {"config": str(args.config), "known_length": args.length, "scale": fit.scale,
+              "residuals_before_px": fit.before, "residuals_after_px": fit.after,
+              "steps": int(fit.num_steps), "solver": str(fit.result), "cameras": changes}
+    (args.out / "refine.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(f"backbone residuals: curve {fit.before['curve_px']:.2f} → {fit.after['curve_px']:.2f}"
+          f" px, base/tip {fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px "
+          f"({int(fit.num_steps)} steps)")
+    rows = [(n, " ".join(f"{x:+.2f}" for x in c["focal_%"]),
+             " ".join(f"{x:+.1f}" for x in c["principal_px"]), f"{c['centre_mm']:.1f}")
+            for n, c in changes.items()]
+    _print_table(rows, ("camera", "focal change %", "principal change px", "centre moved"))
+    if args.length is None:
+        print("no --length given: the scale is the initial calibration's (camera 0 to 1).")
+    print(f"\nwrote {path} and {args.out / 'refine.json'}; to track with it, set "
+          f'recording.calibration = "{path.resolve()}" in the config.')
     return 0
 
 
@@ -288,6 +371,43 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("config", type=Path, help="the run's TOML config")
     tr.add_argument("--out", type=Path, required=True, help="output folder")
     tr.set_defaults(func=cmd_track)
+
+    ba = sub.add_parser("batch", help="track every recording of a dataset, locally or on a"
+                        " Dask cluster, with a summary CSV")
+    ba.add_argument("dataset", type=Path, help="a folder of recordings (each a sub-folder with "
+                    "a config.toml) or a manifest CSV (columns config and, optional, name)")
+    ba.add_argument("--out", type=Path, required=True,
+                    help="output folder: OUT/<name>/ per recording, OUT/summary.csv")
+    ba.add_argument("--force", action="store_true",
+                    help="rerun recordings that already hold a completed result")
+    ba.add_argument("--workers", type=int, default=None,
+                    help="local processes (default 1: in this process)")
+    where = ba.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="a Dask scheduler, e.g. tcp://host:8786 (needs octojax[cluster])")
+    where.add_argument("--slurm", action="store_true",
+                       help="start Dask workers as SLURM jobs (dask-jobqueue, octojax[cluster])")
+    ba.add_argument("--jobs", type=int, default=1, help="SLURM jobs (Dask workers, default 1)")
+    ba.add_argument("--slurm-cores", type=int, default=4, help="CPUs per job (default 4)")
+    ba.add_argument("--slurm-memory", default="16GB", help="memory per job (default 16GB)")
+    ba.add_argument("--slurm-walltime", default="01:00:00",
+                    help="time limit per job, HH:MM:SS (default 01:00:00)")
+    ba.add_argument("--slurm-queue", default=None, help="SLURM partition (-p)")
+    ba.add_argument("--slurm-account", default=None, help="SLURM account (-A)")
+    ba.add_argument("--slurm-extra", action="append", metavar="DIRECTIVE",
+                    help="another #SBATCH line, e.g. --slurm-extra=--gres=gpu:1; repeatable")
+    ba.set_defaults(func=cmd_batch)
+
+    rf = sub.add_parser("refine", help="refine a config's calibration so that the 3D backbones"
+                        " reproject onto the tracked 2D backbones in every view")
+    rf.add_argument("config", type=Path, help="the run's TOML config")
+    rf.add_argument("--out", type=Path, required=True,
+                    help="output folder: calibration_refined.toml, refine.json")
+    rf.add_argument("--length", type=float, default=None,
+                    help="the arm's length in world units (mm): fixes the scale")
+    rf.add_argument("--max-steps", type=int, default=50,
+                    help="Levenberg–Marquardt steps (default 50)")
+    rf.set_defaults(func=cmd_refine)
 
     sg = sub.add_parser("segment", help="SWA silhouettes of a config's videos, and pictures "
                         "of each view's pyramid for choosing the level")

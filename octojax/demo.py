@@ -5,10 +5,10 @@ arm by default, with its ground truth), writes it as a user would have it (video
 calibration, config with the two user annotations), runs ``octojax track`` on it, and
 measures the result against the truth (``octojax evaluate``).
 
-Silhouettes: SWA segmentation (paper §3.1) is not part of octojax yet, so the demo hands the
-pipeline the renderer's silhouettes through the config's ``[segmentation] masks`` — the same
-route a lab with its own segmenter takes. The figures therefore measure stages 2–4 (skeleton,
-2D and 3D backbones) on exact silhouettes.
+Silhouettes: the demo hands the pipeline the renderer's silhouettes through the config's
+``[segmentation] masks`` — the route a lab with its own segmenter takes — so that its figures
+measure stages 2–4 (skeleton, 2D and 3D backbones) on exact silhouettes; without ``masks`` the
+pipeline runs SWA (§3.1) from the config's clicks (``octojax segment``).
 
 ``demo_rig`` and ``calibration_frame`` are a small fixed rig and calibration object for
 examples and tests of the geometry stage.

@@ -21,12 +21,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from octojax.errors import InputError
 from octojax.geometry import Rig
-from octojax.io.config import Config, ViewAnnotation
+from octojax.io.config import Config, ViewAnnotation, load_config
+from octojax.io.results import write_result
 from octojax.io.timing import StageTimer
 from octojax.reconstruct import FLAGS as FLAGS3D
 from octojax.reconstruct import ReconstructionParams, reconstruct
@@ -320,3 +322,11 @@ def run(config: Config, progress: Progress | None = None) -> Result:
     for key in ("total_wall_s", "total_compile_s"):
         result.timings[key] = before[key] + result.timings[key]
     return result
+
+
+def track_config(config_path: str | Path, out: str | Path, progress: Progress | None = None):
+    """What ``octojax track CONFIG --out OUT`` does: read and validate the config, run the
+    pipeline, write every result file into ``out``. Returns (Result, {name: path written})."""
+    config = load_config(config_path)
+    result = run(config, progress)
+    return result, write_result(result, out, config.to_dict())

@@ -1,0 +1,468 @@
+"""Runs over datasets: ``octojax track`` on every recording of a folder or a manifest CSV,
+locally or on a Dask cluster (``octojax batch DATASET --out OUT``).
+
+A dataset is either a folder whose sub-folders each hold a recording's ``config.toml``, or a
+manifest CSV with a ``config`` column (paths relative to the CSV's folder) and an optional
+``name`` column (:func:`find_recordings`). :func:`run_batch` runs one task per recording; each
+writes ``OUT/<name>/`` exactly as ``octojax track`` does (:func:`track_config`, the command's
+own code path), plus ``evaluation.json`` when a ground truth ``truth.npz`` lies beside the
+config, and last ``done.json``, the marker of a completed result. ``OUT/summary.csv`` has one
+row per recording (:data:`SUMMARY_COLUMNS`) and is rewritten as each one finishes.
+
+Where the tasks run:
+
+* locally (the default), ``workers`` = 1: one after another in this process. One JAX process
+  already spreads a recording over all CPU cores (XLA's threads), and on a GPU each process
+  claims most of its memory, so more processes rarely help; in one process a batch of
+  recordings of one size also compiles the kernels once, not once per recording.
+* locally, ``workers`` = N > 1: N processes (``concurrent.futures.ProcessPoolExecutor``,
+  started with "spawn": JAX is not fork-safe), for many short recordings on a machine with many
+  cores. Plain processes, not a Dask ``LocalCluster``, so that a local run needs no dependency
+  beyond octojax's own.
+* on a Dask cluster (``scheduler``: an address such as ``"tcp://host:8786"``, a
+  ``distributed.Client`` or a cluster object such as :func:`slurm_cluster`'s): one Dask task per
+  recording. Workers need octojax installed and OUT on a file system they share with this
+  machine. Dask is optional: ``pip install "octojax[cluster]"``.
+
+Resuming: a recording whose folder holds ``done.json`` is skipped (unless ``force``); the
+marker is written only after every other file, and removed before a recording is (re)run, so a
+run interrupted at any point never leaves a folder that looks complete. Failures: whatever goes
+wrong in one recording (a user mistake in its config, a missing video, a bug) is recorded with
+its message in the summary and the traceback in ``OUT/<name>/error.txt``; the other recordings
+go on. Mistakes in the dataset itself (a missing folder, a manifest without a ``config``
+column, two recordings of one name, OUT a file) stop before any work with one
+:class:`~octojax.errors.InputError`.
+
+Each task runs in float32, as ``octojax track`` does, whatever the worker's global JAX setting
+(a thread-local ``jax.enable_x64(False)``). A process runs one task at a time, even a Dask
+worker with several threads: two JAX computations running at once in one process can deadlock
+XLA's CPU thread pool (both of its threads waiting inside batched LAPACK calls; seen on a
+2-core machine), and one recording already keeps every core busy. This module writes files but
+prints nothing: progress goes through callbacks.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import threading
+import time
+import traceback as tb
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from octojax.errors import InputError
+from octojax.pipeline import track_config
+
+#: the marker of a completed result in ``OUT/<name>/``, written last
+DONE = "done.json"
+#: the summary file in ``OUT``
+SUMMARY = "summary.csv"
+#: accuracy columns of the summary: (column, key of evaluate()'s report, key inside it)
+_ACCURACY = (
+    ("median_3d_mm", "backbone3d", "median"),
+    ("p95_3d_mm", "backbone3d", "p95"),
+    ("median_3d_percent", "backbone3d", "median_percent"),
+    ("p95_3d_percent", "backbone3d", "p95_percent"),
+    ("tip_median_mm", "tip", "median"),
+)
+#: one recording at a time per process: XLA's CPU runtime can deadlock when two threads run
+#: computations at once (both intra-op pool threads waiting in batched LAPACK calls; seen with
+#: jaxlib 0.10.2 on 2 cores, a batched jnp.linalg.solve in two threads suffices)
+_ONE_AT_A_TIME = threading.Lock()
+#: columns of ``OUT/summary.csv``
+SUMMARY_COLUMNS = ("name", "config", "status", "error", "frames", "valid_frames",
+                   *(c for c, _, _ in _ACCURACY), "wall_s", "track_s", "compile_s")
+_CLUSTER_EXTRA = 'pip install "octojax[cluster]"'
+
+Progress = Callable[[str, int, int], None]  # (stage, done, total), as the pipeline's
+
+
+@dataclass(frozen=True)
+class BatchItem:
+    """One recording of a dataset: ``name`` (its output folder ``OUT/<name>``) and the
+    absolute path of its ``config``."""
+
+    name: str
+    config: Path
+
+
+@dataclass(frozen=True)
+class BatchRecord:
+    """What became of one recording; one row of ``summary.csv``.
+
+    status : "ok" (tracked now), "skipped" (a completed result was already there; the figures
+    are that run's) or "failed" (``error`` says why, ``traceback`` where). frames,
+    valid_frames : frames tracked and those with a 3D backbone. accuracy : the
+    :data:`SUMMARY_COLUMNS` accuracy figures against ``truth.npz`` beside the config (world
+    units, % of the true arm length), empty without a truth. wall_s : seconds for the whole
+    task (read, track, write, evaluate); track_s, compile_s : the pipeline's total and the part
+    JAX spent compiling.
+    """
+
+    name: str
+    config: Path
+    status: str
+    error: str = ""
+    frames: int | None = None
+    valid_frames: int | None = None
+    accuracy: dict[str, float] = field(default_factory=dict)
+    wall_s: float | None = None
+    track_s: float | None = None
+    compile_s: float | None = None
+    traceback: str = ""
+
+    def row(self) -> dict[str, str]:
+        """The summary CSV row: {column: text}, empty where there is no value."""
+        def fmt(v, nd):
+            return "" if v is None else f"{v:.{nd}f}"
+
+        row = {"name": self.name, "config": str(self.config), "status": self.status,
+               "error": " ".join(self.error.split()),
+               "frames": "" if self.frames is None else str(self.frames),
+               "valid_frames": "" if self.valid_frames is None else str(self.valid_frames)}
+        row |= {c: fmt(self.accuracy.get(c), 4) for c, _, _ in _ACCURACY}
+        row |= {k: fmt(getattr(self, k), 2) for k in ("wall_s", "track_s", "compile_s")}
+        return row
+
+
+def _dataset_help() -> str:
+    return ("give a folder of recordings (each a sub-folder with a config.toml) or a manifest "
+            "CSV with a `config` column")
+
+
+def _default_name(config: Path) -> str:
+    return config.parent.name if config.stem == "config" else config.stem
+
+
+def _read_manifest(path: Path) -> list[BatchItem]:
+    with path.open(newline="", encoding="utf-8-sig") as fh:
+        reader = csv.DictReader(fh)
+        columns = [c.strip() for c in reader.fieldnames or []]
+        if "config" not in columns:
+            raise InputError(f"{path}: the manifest has no `config` column (columns: "
+                             f"{', '.join(columns) or 'none'}); its first line must name the "
+                             "columns, e.g. `name,config`, one recording per line below.")
+        items = []
+        for row in reader:
+            row = {(k or "").strip(): (v or "").strip() for k, v in row.items()
+                   if isinstance(v, str) or v is None}
+            where = f"{path}, line {reader.line_num}"
+            if not row.get("config"):
+                raise InputError(f"{where}: empty `config`; give the path of the recording's "
+                                 "config.toml (relative to the manifest's folder).")
+            config = Path(row["config"]).expanduser()
+            config = (config if config.is_absolute() else path.parent / config).resolve()
+            name = row.get("name") or _default_name(config)
+            if name in (".", "..") or "/" in name or "\\" in name or name.startswith("."):
+                raise InputError(f"{where}: the name {name!r} is not a plain folder name; "
+                                 "give a `name` without '/', '\\' or a leading '.'.")
+            items.append(BatchItem(name, config))
+    if not items:
+        raise InputError(f"{path}: the manifest lists no recordings; add one line per "
+                         "recording under the header (`name,config`).")
+    return items
+
+
+def find_recordings(dataset: str | Path) -> list[BatchItem]:
+    """The recordings of a dataset, in order: a folder's sub-folders holding a
+    ``config.toml`` (sorted by name; the name is the sub-folder's), or the rows of a manifest
+    CSV (``config`` relative to the CSV's folder; ``name`` optional, by default the config's
+    folder name, or the file's stem when it is not called config.toml).
+
+    Raises :class:`InputError` for a missing dataset, a folder without recordings, a manifest
+    without a ``config`` column or rows, and two recordings with one name.
+    """
+    path = Path(dataset).expanduser()
+    if not path.exists():
+        raise InputError(f"{path}: dataset not found; {_dataset_help()}.")
+    if path.is_dir():
+        items = [BatchItem(p.name, (p / "config.toml").resolve()) for p in sorted(path.iterdir())
+                 if p.is_dir() and not p.name.startswith(".") and (p / "config.toml").is_file()]
+        if not items:
+            hint = (" It is one recording itself: run `octojax track` on its config, or give the"
+                    " folder above it." if (path / "config.toml").is_file() else "")
+            raise InputError(f"{path}: no recordings here (no sub-folder holds a config.toml);"
+                             f" {_dataset_help()}.{hint}")
+    elif path.suffix.lower() == ".csv":
+        items = _read_manifest(path)
+    else:
+        raise InputError(f"{path}: not a folder or a .csv manifest; {_dataset_help()}.")
+    seen: dict[str, Path] = {}
+    for item in items:
+        if item.name in seen:
+            raise InputError(f"{path}: two recordings are named {item.name!r} ({seen[item.name]}"
+                             f" and {item.config}); their outputs would overwrite each other. "
+                             "Give each a distinct value in a `name` column.")
+        seen[item.name] = item.config
+    return items
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _completed(item: BatchItem, out: Path) -> BatchRecord | None:
+    """The record of a completed result in ``out/<name>/`` (status "skipped"), else None."""
+    try:
+        done = json.loads((out / item.name / DONE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(done, dict) or done.get("status") != "ok":
+        return None
+    keep = {k: done.get(k) for k in ("frames", "valid_frames", "wall_s", "track_s", "compile_s")}
+    return BatchRecord(item.name, item.config, "skipped", accuracy=done.get("accuracy") or {},
+                       **keep)
+
+
+def _accuracy(item: BatchItem, folder: Path) -> dict[str, float]:
+    """evaluate() against truth.npz beside the config (as `octojax evaluate` does, writing
+    evaluation.json); {} when there is no truth."""
+    from octojax.io import read_npz
+    from octojax.io.results import read_result
+    from octojax.metrics import evaluate
+
+    truth_path = item.config.parent / "truth.npz"
+    if not truth_path.is_file():
+        return {}
+    truth = read_npz(truth_path, required=("backbone3d",))
+    try:
+        report = evaluate(read_result(folder), truth)
+    except ValueError as e:
+        raise InputError(f"{truth_path}: {e}") from None
+    (folder / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
+    return {c: float(report[part][key]) for c, part, key in _ACCURACY}
+
+
+def _run_task(item: BatchItem, out: Path) -> BatchRecord:
+    """Track one recording into ``out/<name>/``; never raises for the recording's own errors
+    (one Dask or process-pool task). One task at a time per process (see the module
+    docstring)."""
+    with _ONE_AT_A_TIME:
+        return _track_one(item, out)
+
+
+def _track_one(item: BatchItem, out: Path) -> BatchRecord:
+    import jax
+
+    t0 = time.perf_counter()
+    folder = out / item.name
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        for stale in (DONE, "evaluation.json", "error.txt"):
+            (folder / stale).unlink(missing_ok=True)
+        with jax.enable_x64(False):  # as `octojax track` runs, whatever this worker's setting
+            result, _ = track_config(item.config, folder)
+        accuracy = _accuracy(item, folder)
+        record = BatchRecord(item.name, item.config, "ok", frames=len(result.frame),
+                             valid_frames=int(result.valid_frames.sum()), accuracy=accuracy,
+                             wall_s=time.perf_counter() - t0,
+                             track_s=float(result.timings["total_wall_s"]),
+                             compile_s=float(result.timings["total_compile_s"]))
+        done = asdict(record) | {"config": str(item.config),
+                                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        _write_text_atomic(folder / DONE, json.dumps(done, indent=2) + "\n")
+        return record
+    except Exception as e:  # a batch goes on whatever one recording does
+        message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"
+        trace = tb.format_exc()
+        try:
+            (folder / "error.txt").write_text(f"{item.config}\n{trace}")
+        except OSError:
+            pass
+        return BatchRecord(item.name, item.config, "failed", error=message,
+                           wall_s=time.perf_counter() - t0, traceback=trace)
+
+
+def _lost(item: BatchItem, e: BaseException, where: str) -> BatchRecord:
+    """The record of a task whose worker died or could not run it."""
+    return BatchRecord(item.name, item.config, "failed",
+                       error=f"{where} running it failed ({type(e).__name__}: {e})",
+                       traceback="".join(tb.format_exception(e)))
+
+
+def _write_summary(path: Path, records: list[BatchRecord]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=SUMMARY_COLUMNS)
+        w.writeheader()
+        for r in records:
+            w.writerow(r.row())
+    os.replace(tmp, path)
+
+
+def _import_distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise InputError("running on a Dask cluster needs Dask's distributed scheduler, which "
+                         f"is not installed; install the cluster extra: {_CLUSTER_EXTRA}"
+                         ) from None
+    return distributed
+
+
+def _run_local(pending, out: Path, workers: int, report) -> None:
+    if workers == 1:
+        for i, item in pending:
+            report(i, _run_task(item, out))
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_run_task, item, out): (i, item) for i, item in pending}
+        for fut in as_completed(futures):
+            i, item = futures[fut]
+            try:
+                record = fut.result()
+            except Exception as e:  # the worker process died (memory?) or could not start
+                record = _lost(item, e, "the worker process")
+            report(i, record)
+
+
+def _run_dask(pending, out: Path, scheduler, report) -> None:
+    import uuid
+
+    distributed = _import_distributed()
+    own = not isinstance(scheduler, distributed.Client)
+    if isinstance(scheduler, str):
+        try:
+            client = distributed.Client(scheduler, set_as_default=False)
+        except OSError as e:
+            raise InputError(f"{scheduler}: no Dask scheduler answers there ({e}); start one "
+                             "(`dask scheduler`) or check the address.") from None
+    else:
+        client = scheduler if not own else distributed.Client(scheduler, set_as_default=False)
+    futures = {}
+    try:
+        run = uuid.uuid4().hex[:8]
+        for i, item in pending:
+            fut = client.submit(_run_task, item, out, key=f"octojax-{item.name}-{run}",
+                                pure=False)
+            futures[fut.key] = (i, item, fut)
+        done = distributed.as_completed([f for _, _, f in futures.values()], loop=client.loop)
+        for fut in done:
+            i, item, _ = futures[fut.key]
+            try:
+                record = fut.result()
+            except Exception as e:  # the worker died (KilledWorker), or the task was lost
+                record = _lost(item, e, "the Dask worker")
+            report(i, record)
+    finally:
+        # interrupted: drop the tasks not started yet (a running one finishes, unmarked)
+        left = [f for _, _, f in futures.values() if not f.done()]
+        if left:
+            client.cancel(left)
+        if own:
+            client.close()
+
+
+def run_batch(
+    dataset: str | Path,
+    out: str | Path,
+    *,
+    scheduler=None,
+    workers: int | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+    on_record: Callable[[BatchRecord], None] | None = None,
+) -> list[BatchRecord]:
+    """Track every recording of ``dataset`` (:func:`find_recordings`) into ``out/<name>/``
+    and write ``out/summary.csv``; returns one :class:`BatchRecord` per recording, in the
+    dataset's order.
+
+    scheduler : None runs locally (see the module docstring); else a Dask scheduler address
+        (``"tcp://host:8786"``), a ``distributed.Client``, or a cluster (``LocalCluster``,
+        :func:`slurm_cluster`), one task per recording. Needs ``octojax[cluster]``.
+    workers : local processes (default 1: in this process); only for local runs.
+    force : rerun recordings that already hold a completed result (else they are skipped).
+    progress : ``progress("recordings", done, total)`` as recordings finish (skipped ones
+        first); on_record : called with each finished recording's record.
+
+    A recording that fails is recorded as "failed" with its error and the batch goes on;
+    mistakes in the dataset or ``out`` raise :class:`InputError` before any work.
+    """
+    items = find_recordings(dataset)
+    out = Path(out).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: is a file; the output must be a folder (it gets one "
+                         f"sub-folder per recording and {SUMMARY}).")
+    if scheduler is None:
+        workers = 1 if workers is None else workers
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise InputError(f"workers must be a whole number ≥ 1; got {workers!r}.")
+    else:
+        if workers is not None:
+            raise InputError("workers is for local runs; a Dask cluster has its own workers "
+                             "(leave workers out, or scheduler to run locally).")
+        _import_distributed()  # a clear message before any work
+    out.mkdir(parents=True, exist_ok=True)
+
+    records: list[BatchRecord | None] = [None] * len(items)
+    count = 0
+
+    def report(i: int, record: BatchRecord) -> None:
+        nonlocal count
+        records[i] = record
+        count += 1
+        _write_summary(out / SUMMARY, [r for r in records if r is not None])
+        if on_record is not None:
+            on_record(record)
+        if progress is not None:
+            progress("recordings", count, len(items))
+
+    if progress is not None:
+        progress("recordings", 0, len(items))
+    pending = []
+    for i, item in enumerate(items):
+        done = None if force else _completed(item, out)
+        if done is not None:
+            report(i, done)
+        else:
+            pending.append((i, item))
+    if pending:
+        if scheduler is None:
+            _run_local(pending, out, workers, report)
+        else:
+            _run_dask(pending, out, scheduler, report)
+    return list(records)
+
+
+def slurm_cluster(
+    *,
+    jobs: int = 1,
+    cores: int = 4,
+    memory: str = "16GB",
+    walltime: str = "01:00:00",
+    queue: str | None = None,
+    account: str | None = None,
+    job_extra: tuple[str, ...] = (),
+    **kwargs,
+):
+    """A Dask cluster of ``jobs`` SLURM jobs (dask-jobqueue ``SLURMCluster``) for
+    :func:`run_batch`'s ``scheduler``: each job is one Dask worker with ``cores`` CPUs
+    (``--cpus-per-task``), ``memory`` (``--mem``) and ``walltime`` (``-t``), running one
+    recording at a time on all its cores. ``queue`` (``-p``), ``account`` (``-A``),
+    ``job_extra`` (more ``#SBATCH`` lines, e.g. ``"--gres=gpu:1"``) and ``kwargs`` (other
+    ``SLURMCluster`` arguments, e.g. ``interface="ib0"``) as the lab's cluster needs. The jobs
+    are submitted (``sbatch``) when it returns; close it when done. Needs ``octojax[cluster]``.
+    """
+    try:
+        from dask_jobqueue import SLURMCluster
+    except ImportError:
+        raise InputError("running on SLURM needs dask-jobqueue, which is not installed; "
+                         f"install the cluster extra: {_CLUSTER_EXTRA}") from None
+    if jobs < 0 or cores < 1:
+        raise InputError(f"a SLURM cluster needs jobs ≥ 0 and cores ≥ 1; got jobs={jobs}, "
+                         f"cores={cores}.")
+    # one Dask thread per job (cores=1): a recording already uses every core through XLA
+    cluster = SLURMCluster(cores=1, processes=1, job_cpu=cores, memory=memory,
+                           walltime=walltime, queue=queue, account=account,
+                           job_extra_directives=list(job_extra), **kwargs)
+    if jobs:
+        cluster.scale(jobs=jobs)
+    return cluster
