@@ -183,8 +183,8 @@ class BundleAdjustment(eqx.Module):
 
 def refine_calibration(
     cameras: Camera,
-    points_image: Float[Array, "V M 2"],
-    points_world: Float[Array, "M 3"],
+    points_image: Float[Array, "V M 2"] | None,
+    points_world: Float[Array, "M 3"] | None,
     visible: Bool[Array, "V M"] | None = None,
     *,
     refine_points: bool = True,
@@ -204,9 +204,12 @@ def refine_calibration(
     ----------
     cameras : Camera, batched (V, …)
         Initial cameras (e.g. ``Rig.cameras``).
-    points_image : (V, M, 2) array
+    points_image : (V, M, 2) array, or None
         Observed (distorted) pixels of M points in V views; NaN allowed where not visible.
-    points_world : (M, 3) array
+        None (with ``points_world`` None): no points, only ``extra_residuals`` (e.g. the
+        backbone residuals of :func:`octojax.refine.refine_rig`); the gauge is then fixed as
+        with ``refine_points=True``.
+    points_world : (M, 3) array, or None
         Initial 3D points (e.g. from :func:`triangulate`), or the known points of a
         calibration object with ``refine_points=False``.
     visible : (V, M) bool array, optional
@@ -225,9 +228,16 @@ def refine_calibration(
     throw : bool
         Raise when the solver fails; with False inspect ``result``.
     """
+    V = np.shape(cameras.focal)[0] if np.ndim(cameras.focal) == 2 else 0
+    if (points_image is None) != (points_world is None):
+        raise InputError("give both `points_image` and `points_world`, or neither.")
+    if points_world is None:
+        if extra_residuals is None:
+            raise InputError("without points, `extra_residuals` must give the residuals.")
+        points_image, points_world, refine_points = np.zeros((max(V, 1), 0, 2)), np.zeros(
+            (0, 3)), True
     check_trailing_shape("points_world", points_world, (3,), min_ndim=2)
     check_trailing_shape("points_image", points_image, (2,), min_ndim=3)
-    V = np.shape(cameras.focal)[0] if np.ndim(cameras.focal) == 2 else 0
     if V < 1 or np.ndim(points_image) != 3 or np.shape(points_image)[0] != V:
         raise InputError(
             f"`points_image` must have shape (V, M, 2) with V = {V} cameras; got"
@@ -259,7 +269,9 @@ def refine_calibration(
 def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distortion, loss,
                    loss_scale, extra_residuals, max_steps, rtol, atol, throw):
     mask = _distortion_mask(distortion)
-    scene = jnp.mean(jnp.linalg.norm(cams0.translation, axis=-1)) + jnp.std(X0)
+    scene = jnp.mean(jnp.linalg.norm(cams0.translation, axis=-1))
+    if X0.shape[0]:
+        scene = scene + jnp.std(X0)
     cam_first = jax.tree.map(lambda a: a[0], cams0)
     scales = _scales(cam_first, scene)
     fields = list(_EXTRINSIC) + (list(_INTRINSIC) if refine_intrinsics else [])
@@ -305,6 +317,6 @@ def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distorti
     )
     cams, X = build(sol.value)
     r = reprojection(cams, X)
-    n_vis = jnp.maximum(jnp.sum(vis, axis=1), 1)
+    n_vis = jnp.maximum(jnp.sum(vis, axis=1), 1)  # (an empty sum is 0: rms 0 without points)
     rms = jnp.sqrt(jnp.sum(r * r, axis=(1, 2)) / n_vis)
     return BundleAdjustment(cams, X, rms, r, sol.stats["num_steps"], sol.result)

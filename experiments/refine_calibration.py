@@ -1,0 +1,191 @@
+"""Calibration refinement through the reconstruction on synthetic scenes (issue 8's acceptance).
+
+Run from the repository root::
+
+    python experiments/refine_calibration.py [--views 2 3] [--frames 12] [--seed 0]
+
+Per scene (``octojax.synth.make_scene``: reach, medium difficulty, 640×480, V cameras): the
+2D backbones are tracked once with the pipeline's defaults (silhouettes: the renderer's; the 2D
+stage does not depend on the cameras). Every camera is then perturbed — focal length ×(1 ±
+2 %), rotation by 1.5° about a random axis, translation by 5 mm in a random direction — and
+``octojax.refine.refine_rig`` refines the perturbed rig from the 2D backbones alone, with the
+true arm length as the known length (no calibration points). Printed: the 3D backbone error
+(median point distance to the true backbone, mm and % of the arm length) with the true,
+perturbed and refined cameras, and the camera-parameter errors before and after.
+
+The world frame itself (where camera 0 stands) cannot be seen from the arm, so the 3D error is
+measured after one rigid alignment of the whole recording to the truth (the same alignment for
+every rig, the true one included); the raw error in the world frame is printed beside it.
+Camera errors are relative to camera 0: focal length (% mean absolute), principal point (px),
+relative rotation (°) and camera centre (mm, after the same alignment).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from octojax.geometry import Rig, rotation_matrix
+from octojax.io.config import ViewAnnotation
+from octojax.metrics import curve_distances
+from octojax.pipeline import Recording, track
+from octojax.reconstruct import reconstruct
+from octojax.refine import refine_rig
+from octojax.synth import make_scene
+
+
+def perturb(rig: Rig, seed: int, focal=0.02, angle_deg=1.5, shift_mm=5.0) -> Rig:
+    """Every camera: focal ×(1 ± focal), rotation by angle_deg about a random axis, centre
+    moved by shift_mm in a random direction."""
+    rng = np.random.default_rng(seed)
+    c = rig.cameras
+    V = len(rig)
+    f = np.asarray(c.focal) * (1 + focal * rng.choice([-1.0, 1.0], V))[:, None]
+    axes = rng.normal(size=(V, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    R = [np.asarray(rotation_matrix(jnp.asarray(np.deg2rad(angle_deg) * a))) @
+         np.asarray(rotation_matrix(c.rotation[v])) for v, a in enumerate(axes)]
+    rot = np.stack([_log_rotation(r) for r in R])
+    d = rng.normal(size=(V, 3))
+    d = shift_mm * d / np.linalg.norm(d, axis=1, keepdims=True)
+    centres = np.asarray(c.center) + d
+    t = -np.einsum("vij,vj->vi", np.stack(R), centres)
+    cams = eqx.tree_at(lambda k: (k.focal, k.rotation, k.translation), c,
+                       (jnp.asarray(f), jnp.asarray(rot), jnp.asarray(t)))
+    return Rig(cams, rig.names, rig.image_sizes)
+
+
+def _log_rotation(R):
+    """Rotation vector of a rotation matrix."""
+    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-12:
+        return np.zeros(3)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return angle * w / (2 * np.sin(angle))
+
+
+def _kabsch(A, B):
+    """R, t with R A + t ≈ B (rows are points)."""
+    ma, mb = A.mean(0), B.mean(0)
+    U, _, Vt = np.linalg.svd((B - mb).T @ (A - ma))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return R, mb - R @ ma
+
+
+def _nearest_on(points, polyline):
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    t = np.clip(np.einsum("pnk,nk->pn", points[:, None] - a[None], ab) /
+                np.maximum(np.sum(ab * ab, -1), 1e-12), 0, 1)
+    q = a[None] + t[..., None] * ab[None]
+    k = np.argmin(np.sum((q - points[:, None]) ** 2, -1), axis=1)
+    return q[np.arange(len(points)), k]
+
+
+def backbone_error(points, truth, align=True):
+    """Median distance (mm) of valid reconstructed points (T, N, 3) to the true backbones
+    (T, n, 3), after a rigid alignment of the whole recording (ICP on closest points), and
+    the alignment (R, t)."""
+    ok = np.all(np.isfinite(points), -1)
+    frames = [t for t in range(len(points)) if ok[t].any()]
+    R, tr = np.eye(3), np.zeros(3)
+    if align:
+        for _ in range(10):
+            A = np.concatenate([points[t][ok[t]] @ R.T + tr for t in frames])
+            B = np.concatenate([_nearest_on(points[t][ok[t]] @ R.T + tr, truth[t])
+                                for t in frames])
+            dR, dt = _kabsch(A, B)
+            R, tr = dR @ R, dR @ tr + dt
+    d = np.concatenate([curve_distances(points[t][ok[t]] @ R.T + tr, truth[t]) for t in frames])
+    return float(np.median(d)), (R, tr)
+
+
+def camera_errors(rig: Rig, truth: Rig, align) -> dict[str, float]:
+    """Focal (% mean abs), principal point (px, mean abs), rotation relative to camera 0 (°,
+    mean over the others), camera centres after the alignment (mm, mean)."""
+    c, g = rig.cameras, truth.cameras
+    f = 100 * np.mean(np.abs(np.asarray(c.focal) / np.asarray(g.focal) - 1))
+    pp = float(np.mean(np.abs(np.asarray(c.principal) - np.asarray(g.principal))))
+    Rc = [np.asarray(rotation_matrix(r)) for r in c.rotation]
+    Rg = [np.asarray(rotation_matrix(r)) for r in g.rotation]
+    rel = [np.rad2deg(np.linalg.norm(_log_rotation((Rc[v] @ Rc[0].T) @ (Rg[v] @ Rg[0].T).T)))
+           for v in range(1, len(rig))]
+    R, t = align
+    centres = np.asarray(c.center) @ R.T + t
+    pos = float(np.mean(np.linalg.norm(centres - np.asarray(g.center), axis=1)))
+    return {"focal_%": f, "principal_px": pp, "rel_rotation_deg": float(np.mean(rel)),
+            "centre_mm": pos}
+
+
+def track_scene(scene):
+    """2D backbones (V, T, N, 2) and validity of a synthetic scene, the pipeline's way."""
+    notes = [ViewAnnotation(1, np.array([a.click], float), a.proximal_polygon,
+                            a.distal_polygon) for a in scene.annotations]
+    rec = Recording(scene.videos, scene.rig, scene.fps)
+    res = track(rec, notes, scene.masks)
+    return res.points2d, res.valid2d
+
+
+def run(views: int, frames: int, seed: int) -> list[tuple]:
+    scene = make_scene("reach", "medium", views=views, frames=frames, seed=seed)
+    truth = scene.movement.backbone
+    length = float(np.median(scene.movement.length))
+    curves, valid = track_scene(scene)
+    true_rig = scene.rig
+    bad = perturb(true_rig, seed + 17)
+    rows = []
+    e_true, al = backbone_error(np.asarray(reconstruct(true_rig, curves, valid).points), truth)
+    for name, rig in (("true", true_rig), ("perturbed", bad)):
+        P = np.asarray(reconstruct(rig, curves, valid).points)
+        e, al = backbone_error(P, truth)
+        raw, _ = backbone_error(P, truth, align=False)
+        rows.append((views, name, e, 100 * e / length, raw, camera_errors(rig, true_rig, al),
+                     ""))
+    t0 = time.perf_counter()
+    fit = refine_rig(bad, curves, valid, known_length=length)
+    took = time.perf_counter() - t0
+    P = np.asarray(reconstruct(fit.rig, curves, valid).points)
+    e, al = backbone_error(P, truth)
+    raw, _ = backbone_error(P, truth, align=False)
+    note = (f"{int(fit.num_steps)} steps, {took:.0f} s; curve residual {fit.before['curve_px']:.2f}"
+            f" → {fit.after['curve_px']:.2f} px, ends {fit.before['ends_px']:.2f} → "
+            f"{fit.after['ends_px']:.2f} px")
+    rows.append((views, "refined", e, 100 * e / length, raw, camera_errors(fit.rig, true_rig, al),
+                 note))
+    ratio = e / e_true
+    rows.append((views, "refined / true", ratio, None, None, None,
+                 "target ≤ 1.2: " + ("met" if ratio <= 1.2 else "missed")))
+    return rows
+
+
+def main():
+    jax.config.update("jax_enable_x64", True)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--views", type=int, nargs="+", default=[2, 3])
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    print(f"reach, medium, 640×480, {args.frames} frames, seed {args.seed}; perturbation: focal"
+          " ±2 %, rotation 1.5°, centre 5 mm, every camera; known length: the true one\n")
+    print("| views | cameras | 3D error (mm, aligned) | % length | raw (mm) | focal % | "
+          "principal px | rel. rotation ° | centre mm | notes |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for V in args.views:
+        for views, name, e, pct, raw, cam, note in run(V, args.frames, args.seed):
+            if cam is None:
+                print(f"| {views} | {name} | ×{e:.2f} | | | | | | | {note} |")
+                continue
+            print(f"| {views} | {name} | {e:.3f} | {pct:.2f} | {raw:.2f} | {cam['focal_%']:.2f} |"
+                  f" {cam['principal_px']:.1f} | {cam['rel_rotation_deg']:.2f} | "
+                  f"{cam['centre_mm']:.1f} | {note} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

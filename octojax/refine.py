@@ -1,0 +1,215 @@
+"""Calibration refinement through the reconstruction (beyond the paper; its §3.3 reconstructs).
+
+Given the tracked 2D backbones of many frames and an initial rig, :func:`refine_rig` adjusts
+the cameras so that the reconstructed 3D backbones reproject onto the 2D backbones in every
+view. The 3D curves are not free parameters: each is the reconstruction of its frame from the
+current cameras (:func:`~octojax.reconstruct.reconstruct`: undistortion, epipolar matching,
+DLT, robust smoothing), so the derivatives flow through matching and triangulation.
+
+Residuals (pixels), per frame t and view v (:func:`backbone_residuals`):
+
+- *curve*: the distance from each reconstructed point's projection to view v's 2D backbone.
+  With three or more views these pin the cameras down (a point matched in two views must land
+  on the third view's curve); with two, epipolar matching makes them nearly zero for any
+  cameras, and the information is in the ends.
+- *ends*: the base and the tip, the two points whose correspondence across views is known
+  (the base at the user's proximal polygon, the tip where tracking ended), triangulated from
+  every view's own and reprojected: projected minus observed. Weighted by ``end_weight``.
+
+A robust loss (Huber by default) on every residual keeps bad frames (a tip hidden in one view,
+a mismatch) from pulling the cameras. Calibration-object points, when given, add their
+reprojection errors and fix the gauge (the world frame and scale). Without them, camera 0's
+pose and camera 1's distance from it are held during the fit, and the scale comes afterwards
+from ``known_length`` (the median arc length of the valid 3D backbones is set to it by scaling
+every camera translation, which leaves the images unchanged). A weak prior on the intrinsics
+(``intrinsics_prior``) keeps the directions the data cannot see (with two views, focal lengths
+and principal points are not all observable from curves) at their initial values.
+
+The optimiser is optimistix' Levenberg–Marquardt through
+:func:`~octojax.geometry.refine_calibration`'s ``extra_residuals``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from octojax.errors import InputError
+from octojax.geometry import Rig, project, refine_calibration, triangulate
+from octojax.geometry.refine import Loss, robust_weights
+from octojax.reconstruct import ReconstructionParams, _curve_distances, _reconstruct, reconstruct
+
+
+class BackboneResiduals(eqx.Module):
+    """Residuals of 3D backbones against the 2D backbones (pixels), zero where undefined.
+
+    curve : (T, V, N) distance from each reconstructed point's projection to view v's curve;
+    ends : (V, T, 2, 2) projected minus observed base (index 0) and tip (index 1);
+    frame_ok : (T,) frames with a 3D backbone.
+    """
+
+    curve: Float[Array, "T V N"]
+    ends: Float[Array, "V T 2 2"]
+    frame_ok: Bool[Array, " T"]
+
+    def rms(self) -> dict[str, float]:
+        """RMS of the curve and end residuals over the frames with a 3D backbone (pixels)."""
+        ok = np.asarray(self.frame_ok)
+        curve, ends = np.asarray(self.curve)[ok], np.asarray(self.ends)[:, ok]
+        return {"curve_px": float(np.sqrt(np.mean(curve**2))) if curve.size else float("nan"),
+                "ends_px": float(np.sqrt(np.mean(np.sum(ends**2, -1)))) if ends.size
+                else float("nan")}
+
+
+def backbone_residuals(
+    rig: Rig,
+    curves: Float[Array, "V T N 2"],
+    valid: Bool[Array, "V T N"],
+    params: ReconstructionParams | None = None,
+) -> BackboneResiduals:
+    """Reconstruct every frame from ``rig`` and measure it against the 2D backbones.
+
+    ``curves`` (V, T, N, 2): 2D backbones in the distorted images, base → tip, as tracked;
+    ``valid`` (V, T, N). Pure and differentiable with respect to the rig (NaN-free: failed
+    frames and invalid points contribute zeros).
+    """
+    params = ReconstructionParams() if params is None else params
+    curves = jnp.asarray(curves)
+    valid = jnp.asarray(valid, bool)
+    b = _reconstruct(rig, curves, valid, params)
+    X = b.points  # (T, n, 3), NaN in failed frames
+    frame_ok = jnp.all(jnp.isfinite(X), axis=(-2, -1))
+    X = jnp.where(frame_ok[:, None, None], X, 0.0)
+    x = jnp.where(valid[..., None], curves, 0.0)
+    und = jnp.moveaxis(rig.undistort_points(jnp.moveaxis(x, 0, -2)), -2, 0)  # (V, T, N, 2)
+    P = rig.P
+    d = jax.vmap(lambda Xt, c, ok: _curve_distances(P, Xt, c, ok), in_axes=(0, 1, 1))(
+        X, und, valid)  # (T, V, n)
+    view_ok = jnp.any(valid, axis=-1)  # (V, T)
+    d = jnp.where(frame_ok[:, None, None] & view_ok.T[..., None], d, 0.0)
+
+    N = valid.shape[-1]
+    first = jnp.argmax(valid, axis=-1)  # (V, T)
+    last = N - 1 - jnp.argmax(valid[..., ::-1], axis=-1)
+    ends_2d = jnp.stack([jnp.take_along_axis(und, k[..., None, None], axis=2)[:, :, 0]
+                         for k in (first, last)], axis=2)  # (V, T, 2, 2)
+    # the base and the tip triangulated from every view's own (not taken from the curve, whose
+    # ends come from where epipolar lines cross the other views' curves): a smooth function of
+    # the cameras that is zero exactly when the views' ends correspond
+    ends_3d = triangulate(P, jnp.moveaxis(ends_2d, 0, 2), jnp.broadcast_to(
+        view_ok.T[:, None, :], (view_ok.shape[1], 2, view_ok.shape[0])))  # (T, 2, 3)
+    two = jnp.sum(view_ok, axis=0) >= 2  # (T,)
+    ends_3d = jnp.where(two[:, None, None], ends_3d, 0.0)
+    proj = jax.vmap(lambda p: project(p, ends_3d))(P)  # (V, T, 2, 2)
+    ok = two[None, :, None, None] & view_ok[:, :, None, None]
+    ends = jnp.where(ok, proj - ends_2d, 0.0)
+    return BackboneResiduals(d, ends, frame_ok)
+
+
+class RigRefinement(eqx.Module):
+    """Result of :func:`refine_rig`.
+
+    rig : the refined cameras; scale : the factor applied for ``known_length`` (1 without);
+    before, after : :meth:`BackboneResiduals.rms` figures of the initial and refined rigs
+    (pixels); calibration_rms : (V,) RMS reprojection error of the calibration points (pixels;
+    zeros without points); num_steps, result : the optimiser's.
+    """
+
+    rig: Rig
+    scale: float
+    before: dict
+    after: dict
+    calibration_rms: Float[Array, " V"]
+    num_steps: Int[Array, ""]
+    result: optx.RESULTS
+
+
+def refine_rig(
+    rig: Rig,
+    curves: Float[Array, "V T N 2"],
+    valid: Bool[Array, "V T N"],
+    *,
+    points_world: Float[Array, "M 3"] | None = None,
+    points_image: Float[Array, "V M 2"] | None = None,
+    known_length: float | None = None,
+    refine_intrinsics: bool = True,
+    end_weight: float = 3.0,
+    intrinsics_prior: tuple[float, float] | None = (0.02, 2.0),
+    loss: Loss = "huber",
+    loss_scale: float = 2.0,
+    params: ReconstructionParams | None = None,
+    max_steps: int = 50,
+    throw: bool = False,
+) -> RigRefinement:
+    """Refine a rig from tracked 2D backbones (see the module docstring).
+
+    Parameters
+    ----------
+    rig : the initial V cameras (lens distortion is kept as it is).
+    curves, valid : (V, T, N, 2) 2D backbones in the distorted images and their validity
+        (V, T, N), e.g. ``Result.points2d`` and ``Result.valid2d`` of ``octojax track``.
+    points_world, points_image : a calibration object's known points (M, 3) and their
+        observed pixels (V, M, 2) (NaN where not seen), optional; they fix the scale.
+    known_length : without calibration points, the arm's length in world units (e.g. mm):
+        sets the scale. Without either, the scale of the initial rig's baseline is kept.
+    refine_intrinsics : refine focal lengths and principal points too (poses always).
+    end_weight : weight of the base and tip residuals relative to one curve point's.
+    intrinsics_prior : (relative std of the focal lengths, std of the principal point in
+        pixels) of a Gaussian prior around the initial values; None: no prior. The default
+        (2 %, 2 px) is a typical checkerboard calibration's uncertainty; make it match yours.
+        On a synthetic 3-view scene (seed 3, 12 frames) (5 %, 20 px) left twice the 3D error
+        (0.56 vs 0.30 mm): curves constrain focal length and distance to the arm only jointly.
+    loss, loss_scale : robust loss on every residual (scale in pixels).
+    params : the reconstruction's :class:`~octojax.reconstruct.ReconstructionParams`.
+    """
+    params = ReconstructionParams() if params is None else params
+    curves = jnp.asarray(curves)
+    valid = jnp.asarray(valid, bool)
+    if curves.ndim != 4 or curves.shape[0] != len(rig) or valid.shape != curves.shape[:-1]:
+        raise InputError(f"`curves` must have shape (V={len(rig)}, T, N, 2) and `valid` (V, T,"
+                         f" N); got {curves.shape} and {valid.shape}.")
+    with_points = points_world is not None
+    if with_points and known_length is not None:
+        raise InputError("give `known_length` or calibration points, not both: the points fix"
+                         " the scale.")
+    if known_length is not None and not float(known_length) > 0:
+        raise InputError(f"`known_length` must be positive; got {known_length}.")
+    before = backbone_residuals(rig, curves, valid, params)
+    if not np.any(np.asarray(before.frame_ok)):
+        raise InputError("no frame has a 3D backbone with the initial rig: check the 2D "
+                         "backbones and that the rig's cameras are in the right order.")
+    cams0 = rig.cameras
+    f0 = cams0.focal
+
+    def extra(cams, _points):
+        r = backbone_residuals(Rig(cams, rig.names, rig.image_sizes), curves, valid, params)
+        curve = r.curve * robust_weights(r.curve**2, loss, loss_scale)
+        ends = r.ends * robust_weights(jnp.sum(r.ends**2, -1, keepdims=True), loss, loss_scale)
+        out = {"curve": curve, "ends": end_weight * ends}
+        if intrinsics_prior is not None and refine_intrinsics:
+            sf, sp = intrinsics_prior
+            out["prior"] = ((cams.focal - f0) / (sf * f0),
+                            (cams.principal - cams0.principal) / sp)
+        return out
+
+    ba = refine_calibration(
+        cams0, points_image, points_world, refine_points=False if with_points else True,
+        refine_intrinsics=refine_intrinsics, loss=loss, loss_scale=loss_scale,
+        extra_residuals=extra, max_steps=max_steps, throw=throw)
+    refined = Rig(ba.cameras, rig.names, rig.image_sizes)
+    scale = 1.0
+    if known_length is not None:
+        lengths = np.asarray(reconstruct(refined, curves, valid, params).length)
+        lengths = lengths[np.isfinite(lengths)]
+        if lengths.size:
+            scale = float(known_length) / float(np.median(lengths))
+            cams = eqx.tree_at(lambda c: c.translation, ba.cameras,
+                               ba.cameras.translation * scale)
+            refined = Rig(cams, rig.names, rig.image_sizes)
+    after = backbone_residuals(refined, curves, valid, params)
+    return RigRefinement(refined, scale, before.rms(), after.rms(), ba.rms, ba.num_steps,
+                         ba.result)

@@ -1,0 +1,110 @@
+"""Calibration refinement through the reconstruction (octojax.refine)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from octojax.errors import InputError
+from octojax.geometry import Rig
+from octojax.reconstruct import ReconstructionParams, reconstruct
+from octojax.refine import backbone_residuals, refine_rig
+from octojax.skeleton.curve import resample_by_arc_length
+from octojax.synth import make_movement, make_rig
+
+PARAMS = ReconstructionParams(n_points=40, n_basis=16)
+
+
+def _scene(views=3, frames=3, seed=2):
+    m = make_movement("curl", n_points=60, duration=1.0, fps=frames, seed=seed)
+    pts = m.backbone.reshape(-1, 3)
+    lo, hi = pts.min(0), pts.max(0)
+    rig = make_rig((lo + hi) / 2, 0.5 * np.linalg.norm(hi - lo) + 12, views, 80.0, (640, 480),
+                   False, seed)
+    x = np.moveaxis(np.asarray(rig.project(jnp.asarray(m.backbone))), 2, 0)  # (V, T, n, 2)
+    return m, rig, x, np.ones(x.shape[:-1], bool)
+
+
+def _moved(rig, d):
+    """The rig with its focal lengths, rotations and translations shifted by d's fields."""
+    c = rig.cameras
+    cams = eqx.tree_at(lambda k: (k.focal, k.rotation, k.translation), c,
+                       (c.focal + d["focal"], c.rotation + d["rotation"],
+                        c.translation + d["translation"]))
+    return Rig(cams, rig.names, rig.image_sizes)
+
+
+def test_residual_gradient_matches_finite_differences():
+    """The whole residual (reconstruction by matching + DLT + smoothing, reprojected onto the
+    2D backbones) has the directional derivative that central differences give. The step is
+    small: the residual is piecewise smooth (matching makes discrete choices, e.g. which
+    crossing is the tip's), with kinks ~1e-4 px of camera change apart near the tip."""
+    _, rig, x, valid = _scene(views=2, frames=4)
+    x = x + np.random.default_rng(0).normal(scale=0.3, size=x.shape)
+    c = rig.cameras
+    d0 = {"focal": jnp.zeros_like(c.focal), "rotation": jnp.zeros_like(c.rotation),
+          "translation": jnp.zeros_like(c.translation)}
+    flat0, unravel = ravel_pytree(d0)
+
+    def residual(z):
+        r = backbone_residuals(_moved(rig, unravel(z)), x, valid, PARAMS)
+        return jnp.concatenate([r.curve.ravel(), r.ends.ravel()])
+
+    rng = np.random.default_rng(1)
+    scale = np.concatenate([np.full(c.focal.size, 1.0), np.full(c.rotation.size, 1e-3),
+                            np.full(c.translation.size, 0.5)])  # px, rad, mm
+    f = jax.jit(residual)
+    jvp = jax.jit(lambda z, t: jax.jvp(residual, (z,), (t,))[1])
+    for _ in range(2):
+        t = jnp.asarray(rng.normal(size=flat0.size) * scale)
+        eps = 1e-6
+        fd = (f(flat0 + eps * t) - f(flat0 - eps * t)) / (2 * eps)
+        an = jvp(flat0, t)
+        assert np.all(np.isfinite(np.asarray(an)))
+        assert float(jnp.linalg.norm(an - fd)) <= 1e-3 * float(jnp.linalg.norm(fd)) + 1e-6
+
+
+def test_refinement_reduces_the_residuals_and_keeps_the_known_length():
+    """Two views, perturbed focal lengths, rotations and translations: the refined rig fits
+    the 2D backbones better (the base and tip, where two views carry the information), gives
+    the known length exactly, and reconstructs the known curves better than the perturbed
+    one. (Accuracy against the truth at full size: experiments/refine_calibration.py.)"""
+    m, rig, x, valid = _scene(views=2, frames=4)
+    c = rig.cameras
+    rng = np.random.default_rng(3)
+    d = {"focal": jnp.asarray(c.focal * 0.01 * rng.choice([-1, 1], (2, 1))),
+         "rotation": jnp.asarray(np.deg2rad(0.5) * rng.normal(size=(2, 3)) / np.sqrt(3)),
+         "translation": jnp.asarray(2.0 * rng.normal(size=(2, 3)) / np.sqrt(3))}
+    bad = _moved(rig, d)
+    length = float(np.median(m.length))
+
+    truth = np.stack([np.asarray(resample_by_arc_length(jnp.asarray(b), PARAMS.n_points)
+                                 ) for b in m.backbone]).reshape(-1, 3)
+
+    def shape_error(r):
+        """Median error of all distances between the recording's points (mm): blind to the
+        world frame, which camera 0's held (perturbed) pose and the rescaling move."""
+        P = np.asarray(reconstruct(r, x, valid, PARAMS).points).reshape(-1, 3)
+        d = np.linalg.norm(P[:, None] - P[None], axis=-1)
+        g = np.linalg.norm(truth[:, None] - truth[None], axis=-1)
+        return float(np.median(np.abs(d - g)))
+
+    fit = refine_rig(bad, x, valid, known_length=length, params=PARAMS, max_steps=15)
+    assert fit.after["ends_px"] < 0.5 * fit.before["ends_px"], (fit.before, fit.after)
+    assert 0.8 < fit.scale < 1.25
+    lengths = np.asarray(reconstruct(fit.rig, x, valid, PARAMS).length)
+    assert np.isclose(np.median(lengths), length, rtol=1e-6)
+    assert shape_error(fit.rig) < shape_error(bad), (shape_error(fit.rig), shape_error(bad))
+
+
+def test_mistakes_are_named():
+    _, rig, x, valid = _scene(views=2, frames=4)
+    with pytest.raises(InputError, match="curves"):
+        refine_rig(rig, x[:1], valid[:1])
+    with pytest.raises(InputError, match="known_length"):
+        refine_rig(rig, x, valid, known_length=-1.0)
+    with pytest.raises(InputError, match="not both"):
+        refine_rig(rig, x, valid, known_length=100.0, points_world=np.zeros((6, 3)),
+                   points_image=np.zeros((2, 6, 2)))
