@@ -8,8 +8,10 @@ Per scene (``octojax.synth.make_scene``: reach, medium difficulty, 640×480, V c
 2D backbones are tracked once with the pipeline's defaults (silhouettes: the renderer's; the 2D
 stage does not depend on the cameras). Every camera is then perturbed — focal length ×(1 ±
 2 %), rotation by 1.5° about a random axis, translation by 5 mm in a random direction — and
-``octojax.refine.refine_rig`` refines the perturbed rig from the 2D backbones alone, with the
-true arm length as the known length (no calibration points). Printed: the 3D backbone error
+``octojax.refine.refine_rig`` refines the perturbed rig from the 2D backbones alone (no
+calibration points), once with the true arm length as the known length (the tracked backbone
+may be shorter than the arm: that biases the scale) and once keeping the perturbed rig's
+baseline as the scale. Printed: the 3D backbone error
 (median point distance to the true backbone, mm and % of the arm length) with the true,
 perturbed and refined cameras, and the camera-parameter errors before and after.
 
@@ -148,17 +150,18 @@ def run(views: int, frames: int, seed: int) -> list[tuple]:
         raw, _ = backbone_error(P, truth, align=False)
         rows.append((views, name, e, 100 * e / length, raw, camera_errors(rig, true_rig, al),
                      ""))
-    t0 = time.perf_counter()
-    fit = refine_rig(bad, curves, valid, known_length=length)
-    took = time.perf_counter() - t0
-    P = np.asarray(reconstruct(fit.rig, curves, valid).points)
-    e, al = backbone_error(P, truth)
-    raw, _ = backbone_error(P, truth, align=False)
-    note = (f"{int(fit.num_steps)} steps, {took:.0f} s; curve residual {fit.before['curve_px']:.2f}"
-            f" → {fit.after['curve_px']:.2f} px, ends {fit.before['ends_px']:.2f} → "
-            f"{fit.after['ends_px']:.2f} px")
-    rows.append((views, "refined", e, 100 * e / length, raw, camera_errors(fit.rig, true_rig, al),
-                 note))
+    for label, known in (("refined, known length", length), ("refined, baseline kept", None)):
+        t0 = time.perf_counter()
+        fit = refine_rig(bad, curves, valid, known_length=known)
+        took = time.perf_counter() - t0
+        P = np.asarray(reconstruct(fit.rig, curves, valid).points)
+        e, al = backbone_error(P, truth)
+        raw, _ = backbone_error(P, truth, align=False)
+        note = (f"{int(fit.num_steps)} steps, {took:.0f} s; scale ×{fit.scale:.4f}; curve residual"
+                f" {fit.before['curve_px']:.2f} → {fit.after['curve_px']:.2f} px, ends "
+                f"{fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px")
+        rows.append((views, label, e, 100 * e / length, raw,
+                     camera_errors(fit.rig, true_rig, al), note))
     ratio = e / e_true
     rows.append((views, "refined / true", ratio, None, None, None,
                  "target ≤ 1.2: " + ("met" if ratio <= 1.2 else "missed")))

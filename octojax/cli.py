@@ -404,7 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--out", type=Path, required=True,
                     help="output folder: calibration_refined.toml, refine.json")
     rf.add_argument("--length", type=float, default=None,
-                    help="the arm's length in world units (mm): fixes the scale")
+                    help="the length of the tracked backbone (proximal polygon to tip) in "
+                    "world units (mm): fixes the scale; default: the calibration's baseline")
     rf.add_argument("--max-steps", type=int, default=50,
                     help="Levenberg–Marquardt steps (default 50)")
     rf.set_defaults(func=cmd_refine)
