@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from octojax.geometry import Rig, rotation_matrix
+from octojax.geometry import Rig, rotation_matrix, rotation_vector
 from octojax.io.config import ViewAnnotation
 from octojax.metrics import curve_distances
 from octojax.pipeline import Recording, track
@@ -52,7 +52,7 @@ def perturb(rig: Rig, seed: int, focal=0.02, angle_deg=1.5, shift_mm=5.0) -> Rig
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     R = [np.asarray(rotation_matrix(jnp.asarray(np.deg2rad(angle_deg) * a))) @
          np.asarray(rotation_matrix(c.rotation[v])) for v, a in enumerate(axes)]
-    rot = np.stack([_log_rotation(r) for r in R])
+    rot = np.stack([_rotation_vector(r) for r in R])
     d = rng.normal(size=(V, 3))
     d = shift_mm * d / np.linalg.norm(d, axis=1, keepdims=True)
     centres = np.asarray(c.center) + d
@@ -62,14 +62,8 @@ def perturb(rig: Rig, seed: int, focal=0.02, angle_deg=1.5, shift_mm=5.0) -> Rig
     return Rig(cams, rig.names, rig.image_sizes)
 
 
-def _log_rotation(R):
-    """Rotation vector of a rotation matrix."""
-    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    angle = np.arccos(cos)
-    if angle < 1e-12:
-        return np.zeros(3)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return angle * w / (2 * np.sin(angle))
+def _rotation_vector(R):
+    return np.asarray(rotation_vector(jnp.asarray(R)))
 
 
 def _kabsch(A, B):
@@ -117,7 +111,7 @@ def camera_errors(rig: Rig, truth: Rig, align) -> dict[str, float]:
     pp = float(np.mean(np.abs(np.asarray(c.principal) - np.asarray(g.principal))))
     Rc = [np.asarray(rotation_matrix(r)) for r in c.rotation]
     Rg = [np.asarray(rotation_matrix(r)) for r in g.rotation]
-    rel = [np.rad2deg(np.linalg.norm(_log_rotation((Rc[v] @ Rc[0].T) @ (Rg[v] @ Rg[0].T).T)))
+    rel = [np.rad2deg(np.linalg.norm(_rotation_vector((Rc[v] @ Rc[0].T) @ (Rg[v] @ Rg[0].T).T)))
            for v in range(1, len(rig))]
     R, t = align
     centres = np.asarray(c.center) @ R.T + t
