@@ -94,3 +94,51 @@ def read_result(out_dir: str | Path) -> dict[str, np.ndarray]:
             "reprojection_error": b3["reprojection_error"], "time": b3["time"],
             "frame": b3["frame"], "flags3d": b3["flags"], "points2d": b2["points"],
             "valid2d": b2["valid"], "flags2d": b2["flags"], "masks": m["masks"]}
+
+
+def read_backbones(source) -> dict:
+    """The backbones of a result, without its silhouettes, for exports.
+
+    ``source`` is a result folder (``octojax track --out DIR``), a
+    :class:`~octojax.pipeline.Result`, or the dict :func:`read_result` gives. Returns numpy
+    arrays points3d (T, N, 3) world units, valid3d (T, N), reprojection_error (T, N) px,
+    time (T,) s, frame (T,), points2d (V, T, N, 2) px, valid2d (V, T, N), plus ``names``
+    (V camera names, calibration order) and ``run`` (run.json as a dict; {} when absent).
+    """
+    keys = ("points3d", "valid3d", "reprojection_error", "time", "frame", "points2d", "valid2d")
+    if isinstance(source, str | Path):
+        out = Path(source)
+        if not (out / "backbone3d.npz").is_file():
+            raise InputError(f"{out}: no backbone3d.npz here; is this an `octojax track --out` "
+                             "folder?")
+        b3 = read_npz(out / "backbone3d.npz", required=("points", "valid", "time", "frame"))
+        b2 = read_npz(out / "backbone2d.npz", required=("points", "valid"))
+        run_path = out / "run.json"
+        run = json.loads(run_path.read_text()) if run_path.is_file() else {}
+        arrays = {"points3d": b3["points"], "valid3d": b3["valid"],
+                  "reprojection_error": b3.get("reprojection_error"), "time": b3["time"],
+                  "frame": b3["frame"], "points2d": b2["points"], "valid2d": b2["valid"]}
+        names = run.get("cameras")
+    elif isinstance(source, dict):
+        arrays, names, run = dict(source), source.get("names"), source.get("run", {})
+    elif hasattr(source, "points3d"):
+        arrays = {k: getattr(source, k) for k in keys}
+        names, run = getattr(source, "names", None), {}
+    else:
+        raise InputError(f"expected a result folder, a Result or read_result's dict; got "
+                         f"{type(source).__name__}.")
+    missing = [k for k in keys if k != "reprojection_error" and arrays.get(k) is None]
+    if missing:
+        raise InputError(f"the result lacks {', '.join(missing)}.")
+    out = {k: np.asarray(arrays[k]) for k in keys if arrays.get(k) is not None}
+    T, N = out["points3d"].shape[:2]
+    V = out["points2d"].shape[0]
+    if out["points3d"].shape != (T, N, 3) or out["points2d"].shape[1:] != (T, N, 2):
+        raise InputError(f"points3d {out['points3d'].shape} and points2d "
+                         f"{out['points2d'].shape} do not fit (T, N, 3) and (V, T, N, 2).")
+    out.setdefault("reprojection_error", np.full((T, N), np.nan))
+    names = tuple(f"cam{v}" for v in range(V)) if names is None else tuple(map(str, names))
+    if len(names) != V:
+        raise InputError(f"{len(names)} camera names for {V} views in the result.")
+    out["names"], out["run"] = names, run or {}
+    return out

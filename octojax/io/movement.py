@@ -1,0 +1,134 @@
+"""A tracking result as a ``movement`` poses dataset (xarray; netCDF on disk).
+
+Optional: ``pip install "octojax[movement]"``. The datasets are built by movement's own
+``movement.io.load_poses.from_numpy``, so they are valid movement datasets by construction:
+
+- :func:`to_movement_dataset`: the 3D backbone. ``position`` (time, space, keypoints,
+  individuals) with space = x, y, z in world units, NaN where invalid; ``confidence`` (time,
+  keypoints, individuals) 1 valid / 0 invalid; ``reprojection_error`` (time, keypoints,
+  individuals) px. Coordinates: time = the result's time in seconds (from the start of the
+  video files), ``frame`` (time,) video frame indices, keypoints "p000".."pNNN" base → tip,
+  individuals = ["arm"]. Attributes: source_software "octojax", ds_type "poses", fps,
+  time_unit "seconds", space_unit.
+- :func:`to_movement_views`: the 2D backbones, the same with space = x, y in pixels and a
+  ``view`` dimension (camera names), as ``movement.io.load_multiview_dataset`` builds it.
+
+On disk (:func:`write_movement`) they are netCDF files, as movement saves its datasets;
+:func:`read_movement` (``xarray.load_dataset`` + movement's dataset validator) reads them back.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from octojax.errors import InputError
+from octojax.io.nwb import node_names
+from octojax.io.results import read_backbones
+
+_INSTALL = 'pip install "octojax[movement]"'
+
+
+def _modules():
+    try:
+        import xarray as xr
+        from movement.io import load_poses
+        from movement.validators.datasets import ValidPosesInputs
+    except ImportError as e:
+        raise InputError(f"movement export needs movement ({e.name} is missing): "
+                         f"{_INSTALL}") from None
+    return xr, load_poses, ValidPosesInputs
+
+
+def _fps(arrays: dict, fps: float | None) -> float | None:
+    """The given fps, else the run config's, else 1 / median frame interval; None for T < 2."""
+    if fps is None:
+        fps = arrays["run"].get("config", {}).get("fps")
+    if fps is None and len(arrays["time"]) > 1:
+        dt = float(np.median(np.diff(arrays["time"])))
+        fps = round(1.0 / dt, 6) if dt > 0 else None
+    return None if fps is None else float(fps)
+
+
+def _poses(load_poses, points, valid, arrays, nodes, individual, fps, unit):
+    """One movement poses dataset from points (T, N, D) and validity (T, N)."""
+    import octojax
+
+    ok = np.asarray(valid, bool) & np.all(np.isfinite(points), axis=-1)
+    position = np.where(ok[..., None], points, np.nan).astype(np.float64)
+    ds = load_poses.from_numpy(
+        position_array=np.transpose(position, (0, 2, 1))[..., None],
+        confidence_array=ok.astype(np.float64)[..., None], individual_names=[individual],
+        keypoint_names=nodes, fps=fps, source_software="octojax")
+    frame = np.asarray(arrays["frame"], np.int64)
+    ds = ds.assign_coords(time=np.asarray(arrays["time"], np.float64) if fps else frame)
+    ds = ds.assign_coords(frame=("time", frame))
+    ds.attrs.update(source_software_version=octojax.__version__, space_unit=unit,
+                    confidence_definition="1 valid, 0 invalid (position NaN)")
+    return ds
+
+
+def to_movement_dataset(source, *, individual: str = "arm", fps: float | None = None,
+                        world_unit: str = "mm"):
+    """The 3D backbone of a result as a movement poses dataset (module docstring).
+
+    ``source``: a result folder, a :class:`~octojax.pipeline.Result` or read_result's dict.
+    ``fps``: defaults to the run's, else 1 / the median time step. Returns an
+    ``xarray.Dataset`` with ``position`` (T, 3, N, 1).
+    """
+    _, load_poses, _ = _modules()
+    arrays = read_backbones(source)
+    T, N = arrays["points3d"].shape[:2]
+    ds = _poses(load_poses, arrays["points3d"], arrays["valid3d"], arrays, node_names(N),
+                individual, _fps(arrays, fps), world_unit)
+    err = np.asarray(arrays["reprojection_error"], np.float64)[..., None]
+    ds["reprojection_error"] = (("time", "keypoints", "individuals"), err,
+                                {"units": "pixels"})
+    ds.attrs["cameras"] = ", ".join(arrays["names"])
+    return ds
+
+
+def to_movement_views(source, *, individual: str = "arm", fps: float | None = None):
+    """The 2D backbones of a result as one movement poses dataset with a ``view`` dimension
+    (camera names): ``position`` (V, T, 2, N, 1) px, ``confidence`` (V, T, N, 1)."""
+    xr, load_poses, _ = _modules()
+    arrays = read_backbones(source)
+    N = arrays["points3d"].shape[1]
+    fps = _fps(arrays, fps)
+    views = [_poses(load_poses, arrays["points2d"][v], arrays["valid2d"][v], arrays,
+                    node_names(N), individual, fps, "pixels")
+             for v in range(len(arrays["names"]))]
+    return xr.concat(views, dim=xr.DataArray(list(arrays["names"]), dims="view"))
+
+
+def write_movement(source, path: str | Path, *, views_path: str | Path | None = None,
+                   individual: str = "arm", fps: float | None = None,
+                   world_unit: str = "mm") -> dict[str, Path]:
+    """Write the 3D backbone (and, with ``views_path``, the 2D backbones) as movement netCDF
+    files. Returns {"movement": path, "movement_views": views_path}."""
+    out = {"movement": Path(path)}
+    datasets = {"movement": to_movement_dataset(source, individual=individual, fps=fps,
+                                                world_unit=world_unit)}
+    if views_path is not None:
+        out["movement_views"] = Path(views_path)
+        datasets["movement_views"] = to_movement_views(source, individual=individual, fps=fps)
+    for key, ds in datasets.items():
+        out[key].parent.mkdir(parents=True, exist_ok=True)
+        ds.to_netcdf(out[key])
+    return out
+
+
+def read_movement(path: str | Path):
+    """Load a movement netCDF file into memory and check it with movement's poses validator
+    (required variables ``position``, ``confidence`` and dimensions)."""
+    xr, _, ValidPosesInputs = _modules()
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: netCDF file not found.")
+    ds = xr.load_dataset(path)
+    try:
+        ValidPosesInputs.validate(ds)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{path}: not a movement poses dataset ({e}).") from None
+    return ds
