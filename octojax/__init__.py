@@ -4,7 +4,8 @@ Zelman et al. (2009), J. Neurosci. Methods 182:97–109, in JAX. Stages live in 
 (``octojax.geometry`` …); the most used names are re-exported here.
 """
 
-from octojax import geometry, io
+from octojax import analysis, geometry, io
+from octojax.analysis import Kinematics, KinematicsParams, kinematics
 from octojax.errors import CalibrationFileError, InputError
 from octojax.geometry import (
     Camera,
@@ -24,13 +25,17 @@ __all__ = [
     "CalibrationFileError",
     "Camera",
     "InputError",
+    "Kinematics",
+    "KinematicsParams",
     "Rig",
+    "analysis",
     "calibrate_checkerboard",
     "calibrate_dlt",
     "fit_camera",
     "fundamental_from_projections",
     "geometry",
     "io",
+    "kinematics",
     "read_calibration",
     "refine_calibration",
     "triangulate",

@@ -238,15 +238,15 @@ def _accuracy(item: BatchItem, folder: Path) -> dict[str, float]:
     return {c: float(report[part][key]) for c, part, key in _ACCURACY}
 
 
-def _run_task(item: BatchItem, out: Path) -> BatchRecord:
+def _run_task(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
     """Track one recording into ``out/<name>/``; never raises for the recording's own errors
     (one Dask or process-pool task). One task at a time per process (see the module
     docstring)."""
     with _ONE_AT_A_TIME:
-        return _track_one(item, out)
+        return _track_one(item, out, report)
 
 
-def _track_one(item: BatchItem, out: Path) -> BatchRecord:
+def _track_one(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
     import jax
 
     t0 = time.perf_counter()
@@ -256,7 +256,7 @@ def _track_one(item: BatchItem, out: Path) -> BatchRecord:
         for stale in (DONE, "evaluation.json", "error.txt"):
             (folder / stale).unlink(missing_ok=True)
         with jax.enable_x64(False):  # as `octojax track` runs, whatever this worker's setting
-            result, _ = track_config(item.config, folder)
+            result, _ = track_config(item.config, folder, report=report)
         accuracy = _accuracy(item, folder)
         record = BatchRecord(item.name, item.config, "ok", frames=len(result.frame),
                              valid_frames=int(result.valid_frames.sum()), accuracy=accuracy,
@@ -305,16 +305,17 @@ def _import_distributed():
     return distributed
 
 
-def _run_local(pending, out: Path, workers: int, report) -> None:
+def _run_local(pending, out: Path, workers: int, report, pictures: bool) -> None:
     if workers == 1:
         for i, item in pending:
-            report(i, _run_task(item, out))
+            report(i, _run_task(item, out, pictures))
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_run_task, item, out): (i, item) for i, item in pending}
+        futures = {pool.submit(_run_task, item, out, pictures): (i, item)
+                   for i, item in pending}
         for fut in as_completed(futures):
             i, item = futures[fut]
             try:
@@ -324,7 +325,7 @@ def _run_local(pending, out: Path, workers: int, report) -> None:
             report(i, record)
 
 
-def _run_dask(pending, out: Path, scheduler, report) -> None:
+def _run_dask(pending, out: Path, scheduler, report, pictures: bool) -> None:
     import uuid
 
     distributed = _import_distributed()
@@ -341,7 +342,8 @@ def _run_dask(pending, out: Path, scheduler, report) -> None:
     try:
         run = uuid.uuid4().hex[:8]
         for i, item in pending:
-            fut = client.submit(_run_task, item, out, key=f"octojax-{item.name}-{run}",
+            fut = client.submit(_run_task, item, out, pictures,
+                                key=f"octojax-{item.name}-{run}",
                                 pure=False)
             futures[fut.key] = (i, item, fut)
         done = distributed.as_completed([f for _, _, f in futures.values()], loop=client.loop)
@@ -368,6 +370,7 @@ def run_batch(
     scheduler=None,
     workers: int | None = None,
     force: bool = False,
+    pictures: bool = True,
     progress: Progress | None = None,
     on_record: Callable[[BatchRecord], None] | None = None,
 ) -> list[BatchRecord]:
@@ -380,6 +383,8 @@ def run_batch(
         :func:`slurm_cluster`), one task per recording. Needs ``octojax[cluster]``.
     workers : local processes (default 1: in this process); only for local runs.
     force : rerun recordings that already hold a completed result (else they are skipped).
+    pictures : write each recording's overlays, figures and report.html, as ``octojax track``
+        does (:func:`octojax.io.report.write_report`); False leaves them for ``octojax report``.
     progress : ``progress("recordings", done, total)`` as recordings finish (skipped ones
         first); on_record : called with each finished recording's record.
 
@@ -426,9 +431,9 @@ def run_batch(
             pending.append((i, item))
     if pending:
         if scheduler is None:
-            _run_local(pending, out, workers, report)
+            _run_local(pending, out, workers, report, pictures)
         else:
-            _run_dask(pending, out, scheduler, report)
+            _run_dask(pending, out, scheduler, report, pictures)
     return list(records)
 
 

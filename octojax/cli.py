@@ -3,6 +3,8 @@
 ``octojax demo``                      render a synthetic recording, track it, print its accuracy
 ``octojax segment CONFIG --out DIR``  SWA silhouettes of a config's videos + pyramid pictures
 ``octojax track CONFIG --out DIR``    3D backbones of a recording described by a TOML config
+``octojax report DIR``                overlays, 3D figure, kinematics and report.html of a result
+``octojax export DIR --nwb F --movement F``  a result as NWB (ndx-pose) / movement (netCDF)
 ``octojax batch DATASET --out DIR``   ``track`` on every recording of a folder or manifest CSV
 ``octojax refine CONFIG --out DIR``   refine a config's calibration from its tracked backbones
 ``octojax evaluate DIR --truth FILE`` accuracy of a result against a ground truth (.npz)
@@ -34,6 +36,9 @@ def _setup(verbose: bool, x64: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(levelname)s %(message)s")
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # "no TPU" chatter
+    from octojax.io.jax_cache import enable_compilation_cache
+
+    enable_compilation_cache()  # later runs of the same sizes skip most compiling
 
 
 def _board(text: str) -> tuple[int, int]:
@@ -126,7 +131,7 @@ def cmd_demo(args) -> int:
 def cmd_track(args) -> int:
     from octojax.pipeline import track_config
 
-    result, files = track_config(args.config, args.out, _Progress())
+    result, files = track_config(args.config, args.out, _Progress(), report=args.report)
     n = len(result.frame)
     print(f"3D backbones in {int(result.valid_frames.sum())}/{n} frames")
     bad = [(int(result.frame[t]), "; ".join(result.reasons[t])) for t in range(n)
@@ -137,6 +142,42 @@ def cmd_track(args) -> int:
         print(f"  … {len(bad) - 10} more in run.json")
     _print_timings(result.timings)
     print("\nwrote:\n  " + "\n  ".join(str(p) for p in files.values()))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from octojax.io.report import write_report
+
+    files = write_report(args.dir, truth=args.truth, overlays=args.overlays,
+                         progress=_Progress())
+    print("wrote:\n  " + "\n  ".join(str(p) for p in files.values()))
+    return 0
+
+
+def cmd_export(args) -> int:
+    import datetime
+
+    if args.nwb is None and args.movement is None:
+        raise InputError("say what to write: --nwb FILE.nwb and/or --movement FILE.nc")
+    start = None
+    if args.session_start is not None:
+        try:
+            start = datetime.datetime.fromisoformat(args.session_start)
+        except ValueError:
+            raise InputError(f"--session-start must be an ISO date and time such as "
+                             f"2024-05-01T12:00:00+00:00; got {args.session_start!r}") from None
+    written = []
+    if args.nwb is not None:
+        from octojax.io.nwb import write_nwb
+
+        written.append(write_nwb(args.dir, args.nwb, rig=args.calibration,
+                                 session_start_time=start))
+    if args.movement is not None:
+        from octojax.io.movement import write_movement
+
+        written += write_movement(args.dir, args.movement,
+                                  views_path=args.movement_views).values()
+    print("wrote:\n  " + "\n  ".join(str(p) for p in written))
     return 0
 
 
@@ -159,7 +200,8 @@ def cmd_batch(args) -> int:
             job_extra=tuple(args.slurm_extra or ()))
     try:
         records = run_batch(args.dataset, args.out, scheduler=scheduler, workers=args.workers,
-                            force=args.force, progress=_Progress(), on_record=on_record)
+                            force=args.force, pictures=args.report, progress=_Progress(),
+                            on_record=on_record)
     finally:
         if cluster is not None:
             cluster.close()
@@ -226,27 +268,17 @@ def cmd_refine(args) -> int:
 
 
 def cmd_segment(args) -> int:
-    import cv2
-
     from octojax.io import write_npz
     from octojax.io.config import load_config
+    from octojax.io.report import write_pyramid_pictures
     from octojax.pipeline import load_recording, segment_views
-    from octojax.viz import pyramid_figure
 
     config = load_config(args.config)
     recording = load_recording(config)
     segs = segment_views(config, recording, _Progress())
-    args.out.mkdir(parents=True, exist_ok=True)
-    written = []
+    written = write_pyramid_pictures(segs, recording.rig.names, args.out)
     for name, seg in zip(recording.rig.names, segs, strict=True):
-        pyr = seg.pyramid
-        lv = seg.levels[seg.first]
-        levels = [s for s in (lv - 1, lv, lv + 1) if 1 <= s <= pyr.n_levels]
-        T = pyr.shape[0]
-        img = pyramid_figure(pyr, levels, sorted({0, T // 2, T - 1}), clicks=seg.clicks)
-        cv2.imwrite(str(args.out / f"pyramid_{name}.png"), img)
-        write_npz(args.out / f"masks_{name}.npz", masks=seg.masks)
-        written += [args.out / f"pyramid_{name}.png", args.out / f"masks_{name}.npz"]
+        written.append(write_npz(args.out / f"masks_{name}.npz", masks=seg.masks))
         print(f"{name}: levels {seg.levels} in windows {seg.windows}, "
               f"{seg.n_segments} segments chosen, silhouettes in "
               f"{100 * seg.masks.any(axis=(1, 2)).mean():.0f}% of frames")
@@ -370,7 +402,34 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("track", help="3D backbones of a recording described by a config")
     tr.add_argument("config", type=Path, help="the run's TOML config")
     tr.add_argument("--out", type=Path, required=True, help="output folder")
+    tr.add_argument("--no-report", dest="report", action="store_false",
+                    help="skip the pictures and report.html (`octojax report DIR` makes them "
+                         "later)")
     tr.set_defaults(func=cmd_track)
+
+    rp = sub.add_parser("report", help="pictures, kinematics and report.html of a result folder")
+    rp.add_argument("dir", type=Path, help="an `octojax track --out` folder")
+    rp.add_argument("--truth", type=Path, default=None,
+                    help="ground truth .npz (as `octojax synth` writes) for an accuracy table")
+    rp.add_argument("--no-overlays", dest="overlays", action="store_false",
+                    help="skip the overlay videos")
+    rp.set_defaults(func=cmd_report)
+
+    ex = sub.add_parser("export", help="a result folder as NWB (ndx-pose) and/or a movement "
+                                       "dataset (netCDF)")
+    ex.add_argument("dir", type=Path, help="an `octojax track --out` folder")
+    ex.add_argument("--nwb", type=Path, default=None,
+                    help="write this .nwb file (needs octojax[nwb])")
+    ex.add_argument("--movement", type=Path, default=None,
+                    help="write the 3D backbones as a movement dataset, this .nc file (needs "
+                         "octojax[movement])")
+    ex.add_argument("--movement-views", type=Path, default=None,
+                    help="also the per-view 2D backbones as a movement dataset (.nc)")
+    ex.add_argument("--calibration", type=Path, default=None,
+                    help="the cameras for the NWB file (default: the calibration run.json names)")
+    ex.add_argument("--session-start", default=None,
+                    help="the NWB session's start, ISO 8601 (default: now, with a warning)")
+    ex.set_defaults(func=cmd_export)
 
     ba = sub.add_parser("batch", help="track every recording of a dataset, locally or on a"
                         " Dask cluster, with a summary CSV")
@@ -380,6 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="output folder: OUT/<name>/ per recording, OUT/summary.csv")
     ba.add_argument("--force", action="store_true",
                     help="rerun recordings that already hold a completed result")
+    ba.add_argument("--no-report", dest="report", action="store_false",
+                    help="skip each recording's pictures and report.html")
     ba.add_argument("--workers", type=int, default=None,
                     help="local processes (default 1: in this process)")
     where = ba.add_mutually_exclusive_group()

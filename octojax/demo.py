@@ -44,15 +44,19 @@ def calibration_frame(spacing_mm: float = 50.0, n: int = 4) -> np.ndarray:
 
 
 def run_demo(out_dir: str | Path, preset: str = "reach", difficulty: str = "medium",
-             seed: int = 0, frames: int = 20, progress=None) -> dict:
+             seed: int = 0, frames: int = 20, progress=None, write_pictures: bool = True
+             ) -> dict:
     """Render, track and evaluate one synthetic recording; returns the evaluation dict
     (:func:`octojax.metrics.evaluate`) with ``files`` and ``timings`` added.
 
     Writes ``out_dir/scene/`` (the recording, truth.npz, config.toml, masks_<cam>.npz) and
-    ``out_dir/result/`` (what ``octojax track`` writes, plus evaluation.json).
+    ``out_dir/result/`` (what ``octojax track`` writes, plus evaluation.json); with
+    ``write_pictures`` also the overlays, the 3D figure, the kinematics and report.html
+    (:func:`octojax.io.report.write_report`, with the truth).
     """
     from octojax.io import write_npz
     from octojax.io.config import load_config
+    from octojax.io.report import write_report
     from octojax.io.results import read_result, write_result
     from octojax.io.scene import write_scene
     from octojax.metrics import evaluate
@@ -82,6 +86,8 @@ def run_demo(out_dir: str | Path, preset: str = "reach", difficulty: str = "medi
     truth = dict(np.load(scene_dir / "truth.npz"))
     report = evaluate(read_result(result_dir), truth)
     (result_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
+    if write_pictures:
+        written |= write_report(result_dir, truth=scene_dir / "truth.npz", progress=progress)
     report["files"] = [str(p) for p in written.values()] + [str(result_dir / "evaluation.json")]
     report["timings"] = result.timings
     report["config"] = str(cfg_path)

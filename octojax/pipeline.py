@@ -86,7 +86,8 @@ class Result:
     reprojection_error (T, N) px, time (T,) s, frame (T,) indices in the video files,
     points2d (V, T, N, 2) px, valid2d (V, T, N), masks (V, T, H, W) bool, flags2d (V, T) and
     flags3d (T,) bitmasks, reasons: per frame the list of what went wrong ("cam0: empty", …),
-    timings: seconds per stage (wall, compile, warm).
+    timings: seconds per stage (wall, compile, warm), segmentations: what SWA found per view
+    (for the pyramid pictures; None when the silhouettes came from another tool).
     """
 
     points3d: np.ndarray
@@ -102,6 +103,7 @@ class Result:
     reasons: list[list[str]]
     names: tuple[str, ...]
     timings: dict = field(default_factory=dict)
+    segmentations: list | None = None  # SWA's VideoSegmentation per view, when SWA ran
 
     @property
     def valid_frames(self) -> np.ndarray:
@@ -312,10 +314,16 @@ def run(config: Config, progress: Progress | None = None) -> Result:
     timer = StageTimer()
     with timer.stage("read"):
         recording = load_recording(config)
+    segmentations = None
     with timer.stage("silhouettes"):
-        masks = load_silhouettes(config, recording, progress)
+        if config.masks is None:
+            segmentations = segment_views(config, recording, progress)
+            masks = np.stack([seg.masks for seg in segmentations])
+        else:
+            masks = load_silhouettes(config, recording, progress)
     result = track(recording, list(config.annotations), masks,
                    PipelineParams.from_config(config), progress)
+    result.segmentations = segmentations
     before = timer.summary()
     for key in ("wall_s", "compile_s", "warm_s"):
         result.timings[key] = before[key] | result.timings[key]
@@ -324,9 +332,20 @@ def run(config: Config, progress: Progress | None = None) -> Result:
     return result
 
 
-def track_config(config_path: str | Path, out: str | Path, progress: Progress | None = None):
+def track_config(config_path: str | Path, out: str | Path, progress: Progress | None = None,
+                 report: bool = True):
     """What ``octojax track CONFIG --out OUT`` does: read and validate the config, run the
-    pipeline, write every result file into ``out``. Returns (Result, {name: path written})."""
+    pipeline, write every result file into ``out`` and, with ``report``, the pictures and
+    ``report.html`` (:func:`octojax.io.report.write_report`). Returns (Result, {name: path
+    written})."""
+    from octojax.io.report import write_pyramid_pictures, write_report
+
     config = load_config(config_path)
     result = run(config, progress)
-    return result, write_result(result, out, config.to_dict())
+    files = write_result(result, out, config.to_dict())
+    if result.segmentations is not None:
+        for path in write_pyramid_pictures(result.segmentations, result.names, out):
+            files[path.stem] = path
+    if report:
+        files |= write_report(out, progress=progress)
+    return result, files

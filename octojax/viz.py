@@ -98,3 +98,221 @@ def pyramid_figure(pyramid, levels, frames, video=None, clicks=None) -> np.ndarr
         cv2.putText(img, name, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
         out.append(img)
     return np.concatenate(out, 0)
+
+
+# --- overlays (issue 9): what the tracker saw and found, frame by frame ----------------------
+
+def overlay_frame(image: np.ndarray, mask: np.ndarray | None, points: np.ndarray,
+                  valid: np.ndarray, label: str = "", flagged: str = "") -> np.ndarray:
+    """One frame with its silhouette outline (green), its 2D backbone coloured base (blue) →
+    tip (red), and flagged points (invalid ones) as red crosses.
+
+    image (H, W) in [0, 1]; mask (H, W) bool or None; points (N, 2) px; valid (N,) bool;
+    ``flagged``: the frame's reasons, printed in red when not empty. Returns (H, W, 3) BGR uint8.
+    """
+    out = _to_bgr(image)
+    if mask is not None and np.any(mask):
+        contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_EXTERNAL,
+                                       cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, contours, -1, (80, 220, 80), 1, cv2.LINE_AA)
+    points = np.asarray(points, float)
+    valid = np.asarray(valid, bool) & np.all(np.isfinite(points), axis=-1)
+    if valid.sum() >= 2:
+        out = draw_backbone(out, points[valid])
+    for x, y in points[~valid & np.all(np.isfinite(points), axis=-1)]:
+        c = (int(round(x)), int(round(y)))
+        cv2.drawMarker(out, c, (0, 0, 255), cv2.MARKER_TILTED_CROSS, 7, 1, cv2.LINE_AA)
+    cv2.putText(out, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 255, 255), 1,
+                cv2.LINE_AA)
+    if flagged:
+        cv2.putText(out, flagged[:80], (8, out.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (0, 0, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def overlay_video(video: np.ndarray, masks: np.ndarray | None, points: np.ndarray,
+                  valid: np.ndarray, frames: np.ndarray | None = None, name: str = "",
+                  reasons: list[list[str]] | None = None) -> np.ndarray:
+    """:func:`overlay_frame` for every frame of one view: video (T, H, W), masks (T, H, W),
+    points (T, N, 2), valid (T, N); ``frames`` (T,) the frame numbers printed; ``reasons``
+    per frame. Returns (T, H, W, 3) BGR uint8."""
+    T = video.shape[0]
+    frames = np.arange(T) if frames is None else frames
+    return np.stack([
+        overlay_frame(video[t], None if masks is None else masks[t], points[t], valid[t],
+                      f"{name}  frame {int(frames[t])}",
+                      "; ".join(reasons[t]) if reasons else "")
+        for t in range(T)])
+
+
+def side_by_side(videos: list[np.ndarray]) -> np.ndarray:
+    """Views next to each other: a list of (T, H, W, 3) → (T, H, ΣW, 3); views of another
+    height are scaled to the first's."""
+    H = videos[0].shape[1]
+    rows = []
+    for v in videos:
+        if v.shape[1] != H:
+            w = int(round(v.shape[2] * H / v.shape[1]))
+            v = np.stack([cv2.resize(f, (w, H), interpolation=cv2.INTER_AREA) for f in v])
+        rows.append(v)
+    return np.concatenate(rows, axis=2)
+
+
+# --- figures (matplotlib's object API on an Agg canvas: no display, no global state) --------
+
+def _figure(width: float, height: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def figure_png(fig) -> bytes:
+    """A matplotlib figure as PNG bytes."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def figure_rgb(fig) -> np.ndarray:
+    """A matplotlib figure rendered to an (h, w, 3) RGB uint8 array."""
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def _equal_box(ax, points: np.ndarray) -> None:
+    lo, hi = np.nanmin(points, axis=(0, 1)), np.nanmax(points, axis=(0, 1))
+    centre, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-6)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+
+
+def backbones_3d(points: np.ndarray, time: np.ndarray, *, azimuth: float = -60.0,
+                 elevation: float = 20.0, unit: str = "mm", truth: np.ndarray | None = None,
+                 title: str = "3D backbones over time", size: float = 6.0):
+    """The paper's Fig. 10: every frame's 3D backbone in one plot, colour = time, the base
+    marked. points (T, N, 3) (NaN where a frame failed; those are left out), time (T,) s,
+    ``truth`` (T, M, 3) drawn thin and grey when given. Returns a matplotlib Figure."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    fig = _figure(size, size * 0.85)
+    ax = fig.add_subplot(projection="3d")
+    norm = Normalize(float(np.min(time)), float(max(np.max(time), np.min(time) + 1e-9)))
+    cmap = colormaps["viridis"]
+    if truth is not None:
+        for c in truth:
+            ax.plot(*c.T, color="0.6", lw=0.6)
+    shown = np.all(np.isfinite(points), axis=-1)
+    for t in range(len(points)):
+        c = points[t][shown[t]]
+        if len(c) >= 2:
+            ax.plot(*c.T, color=cmap(norm(time[t])), lw=1.6)
+            ax.scatter(*c[0], color="k", s=6)
+    if shown.any():
+        _equal_box(ax, np.where(shown[..., None], points, np.nan))
+    ax.view_init(elev=elevation, azim=azimuth)
+    ax.set_xlabel(f"x ({unit})")
+    ax.set_ylabel(f"y ({unit})")
+    ax.set_zlabel(f"z ({unit})")
+    ax.set_title(title)
+    fig.colorbar(ScalarMappable(norm, cmap), ax=ax, shrink=0.6, label="time (s)")
+    return fig
+
+
+def turning_frames(points: np.ndarray, time: np.ndarray, n_frames: int = 36,
+                   size: float = 4.5) -> list[np.ndarray]:
+    """The 3D figure seen from ``n_frames`` azimuths round a full turn: a list of (h, w, 3)
+    RGB uint8 images, for a GIF or a video."""
+    fig = backbones_3d(points, time, size=size)
+    ax = fig.axes[0]
+    frames = []
+    for k in range(n_frames):
+        ax.view_init(elev=20.0, azim=-60.0 + 360.0 * k / n_frames)
+        frames.append(figure_rgb(fig))
+    return frames
+
+
+def kinematics_figure(kin, time: np.ndarray):
+    """Kinematics (:func:`octojax.analysis.kinematics`) as pictures: curvature κ(s, t) and
+    torsion τ(s, t) heat maps (s along the arm, t down), and over time the bend point's
+    position and speed, the tip speed and the arm length. Returns a matplotlib Figure."""
+    fig = _figure(11, 7)
+    grid = fig.add_gridspec(2, 4)
+    s = np.asarray(kin.s)
+    smax = float(np.nanmax(s)) if np.isfinite(s).any() else 1.0
+    t0, t1 = float(time[0]), float(time[-1]) if len(time) > 1 else float(time[0]) + 1
+    for k, (name, field, cmap) in enumerate((("curvature κ (1/mm)", kin.curvature, "magma"),
+                                             ("torsion τ (1/mm)", kin.torsion, "coolwarm"))):
+        ax = fig.add_subplot(grid[0, 2 * k:2 * k + 2])
+        img = _on_common_s(s, np.asarray(field), smax)
+        finite = img[np.isfinite(img)]
+        lim = float(np.percentile(np.abs(finite), 98)) if finite.size else 1.0
+        vmin = -lim if cmap == "coolwarm" else 0.0
+        im = ax.imshow(img, aspect="auto", origin="upper", cmap=cmap, vmin=vmin, vmax=lim,
+                       extent=(0, smax, t1, t0), interpolation="nearest")
+        if k == 0:
+            ax.plot(np.asarray(kin.bend_s), time, "c.-", ms=3, lw=0.8, label="bend point")
+            ax.legend(loc="lower right", fontsize=7)
+        ax.set_xlabel("arc length s from the base (mm)")
+        ax.set_ylabel("time (s)")
+        ax.set_title(name)
+        fig.colorbar(im, ax=ax)
+    panels = (("bend point s_b (mm)", kin.bend_s), ("bend speed (mm/s)", kin.bend_speed),
+              ("tip speed (mm/s)", kin.tip_speed), ("arm length (mm)", kin.length))
+    for k, (name, y) in enumerate(panels):
+        ax = fig.add_subplot(grid[1, k])
+        ax.plot(time, np.asarray(y), ".-", lw=1)
+        ax.set_xlabel("time (s)")
+        ax.set_title(name, fontsize=10)
+        ax.grid(alpha=0.3)
+    return fig
+
+
+def _on_common_s(s: np.ndarray, field: np.ndarray, smax: float, n: int = 200) -> np.ndarray:
+    """Resample per-frame profiles field (T, N) at arc lengths s (T, N) onto one grid of n
+    arc lengths in [0, smax] (NaN past a frame's tip) for a heat map."""
+    grid = np.linspace(0.0, smax, n)
+    out = np.full((len(s), n), np.nan)
+    for t in range(len(s)):
+        ok = np.isfinite(s[t]) & np.isfinite(field[t])
+        if ok.sum() >= 2:
+            inside = (grid >= s[t][ok][0]) & (grid <= s[t][ok][-1])
+            out[t, inside] = np.interp(grid[inside], s[t][ok], field[t][ok])
+    return out
+
+
+def quality_figure(time: np.ndarray, reprojection_error: np.ndarray, valid3d: np.ndarray,
+                   valid2d: np.ndarray, names: tuple[str, ...]):
+    """Per-frame quality: the median reprojection error (px) of the 3D backbone, and the share
+    of valid points in 3D and in each view's 2D backbone; failed frames marked. Returns a
+    matplotlib Figure."""
+    fig = _figure(10, 3.2)
+    ax1, ax2 = fig.subplots(1, 2)
+    err = np.where(valid3d, reprojection_error, np.nan)
+    has = np.isfinite(err).any(axis=1)
+    med = np.full(len(time), np.nan)
+    med[has] = np.nanmedian(err[has], axis=1)
+    ax1.plot(time, med, "k.-", lw=1)
+    failed = ~np.any(valid3d, axis=1)
+    for t in time[failed]:
+        ax1.axvline(t, color="r", alpha=0.3)
+    ax1.set_xlabel("time (s)")
+    ax1.set_title("median reprojection error (px); red: no 3D backbone", fontsize=10)
+    ax1.grid(alpha=0.3)
+    ax2.plot(time, 100 * valid3d.mean(axis=1), "k.-", lw=1.5, label="3D")
+    for v, name in enumerate(names):
+        ax2.plot(time, 100 * valid2d[v].mean(axis=1), ".-", lw=1, label=name)
+    ax2.set_ylim(-5, 105)
+    ax2.set_xlabel("time (s)")
+    ax2.set_title("valid points (%)", fontsize=10)
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    return fig

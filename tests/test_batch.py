@@ -62,7 +62,7 @@ def first_run(dataset, cluster, tmp_path_factory):
     """The dataset run on the cluster through its tcp:// address, as `--scheduler` does."""
     out = tmp_path_factory.mktemp("batch") / "out"
     calls, finished = [], []
-    records = run_batch(dataset, out, scheduler=cluster.scheduler_address,
+    records = run_batch(dataset, out, scheduler=cluster.scheduler_address, pictures=False,
                         progress=lambda *a: calls.append(a), on_record=finished.append)
     return out, records, calls, finished
 
@@ -126,7 +126,7 @@ def test_rerun_skips_the_finished_and_retries_the_broken(first_run, dataset, clu
 def test_outputs_are_what_track_writes(first_run, dataset, tmp_path):
     out = first_run[0]
     assert main(["track", str(dataset / "rec0" / "config.toml"), "--out",
-                 str(tmp_path / "t")]) == 0
+                 str(tmp_path / "t"), "--no-report"]) == 0
     assert {p.name for p in (tmp_path / "t").iterdir()} == TRACK_FILES
     for name in ("backbone3d.npz", "backbone2d.npz"):
         a, b = read_npz(tmp_path / "t" / name), read_npz(out / "rec0" / name)
@@ -147,6 +147,7 @@ def test_cli_local_manifest_force_and_an_interrupted_run(dataset, tmp_path, caps
                         f",{rel}/rec2_broken/config.toml\n")
     out = tmp_path / "out"
     assert main(["batch", str(manifest), "--out", str(out)]) == 1  # one failed
+    assert (out / "first" / "report.html").is_file()  # as `octojax track` writes it
     printed = capsys.readouterr()
     assert "[recordings]" in printed.err and "rec2_broken: failed" in printed.err
     assert "1 tracked, 0 skipped" in printed.out and "1 failed" in printed.out
@@ -156,17 +157,17 @@ def test_cli_local_manifest_force_and_an_interrupted_run(dataset, tmp_path, caps
     assert rows[0]["config"] == str(dataset / "rec0" / "config.toml")
 
     stamp = (out / "first" / "backbone3d.npz").stat().st_mtime_ns
-    assert main(["batch", str(manifest), "--out", str(out), "--force"]) == 1
+    assert main(["batch", str(manifest), "--out", str(out), "--force", "--no-report"]) == 1
     assert "first: ok" in capsys.readouterr().err
     assert (out / "first" / "backbone3d.npz").stat().st_mtime_ns != stamp
 
     # killed after the result files but before the marker: not taken as complete
     (out / "first" / DONE).unlink()
-    records = run_batch(manifest, out)
+    records = run_batch(manifest, out, pictures=False)
     assert [r.status for r in records] == ["ok", "failed"]
     assert (out / "first" / DONE).is_file()
     (out / "first" / DONE).write_text('{"status": "o')  # a marker cut short
-    assert run_batch(manifest, out)[0].status == "ok"
+    assert run_batch(manifest, out, pictures=False)[0].status == "ok"
 
 
 def test_local_processes_run_one_task_each(dataset, tmp_path):

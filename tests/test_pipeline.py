@@ -46,9 +46,20 @@ def test_demo_accuracy_and_files(demo):
     assert run_json["config"]["videos"][0].endswith("cam0.avi")
 
 
+def test_demo_writes_report_overlays_and_3d_figure(demo, images_in_chromium):
+    result = demo / "result"
+    for name in ("report.html", "overlay_cam0.mp4", "overlay_cam1.mp4", "overlay_all.mp4",
+                 "backbone3d.png", "backbone3d_turn.gif", "kinematics.npz", "kinematics.png"):
+        assert (result / name).stat().st_size > 0, name
+    page = (result / "report.html").read_text()
+    assert "<h2>Accuracy against the ground truth</h2>" in page  # the demo knows its truth
+    seen = images_in_chromium(result / "report.html")
+    assert seen == {"images": 5, "broken": []}
+
+
 def test_track_and_evaluate_commands(demo, tmp_path, capsys):
     cfg = demo / "scene" / "config.toml"
-    assert main(["track", str(cfg), "--out", str(tmp_path / "r")]) == 0
+    assert main(["track", str(cfg), "--out", str(tmp_path / "r"), "--no-report"]) == 0
     assert "3D backbones in 4/4 frames" in capsys.readouterr().out
     assert main(["evaluate", str(tmp_path / "r"), "--truth",
                  str(demo / "scene" / "truth.npz")]) == 0

@@ -79,6 +79,33 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     return path
 
 
+def write_colour_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
+    """Write colour frames (T, H, W, 3) BGR uint8 as an ``.mp4`` (MPEG-4 Part 2, the codec
+    OpenCV's wheels carry; VLC, mpv, QuickTime and Windows players read it). For pictures
+    (overlays), not for data: it is lossy."""
+    path = Path(path)
+    frames = np.asarray(frames)
+    if path.suffix.lower() != ".mp4":
+        raise InputError(f"{path}: write_colour_video writes .mp4 files; use a .mp4 suffix.")
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or not len(frames):
+        raise InputError(f"{path}: frames must be a non-empty (T, H, W, 3) uint8 array, got "
+                         f"{frames.dtype} {frames.shape}.")
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"{path}: fps must be a positive number, got {fps!r}.")
+    _, h, w, _ = frames.shape
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    if not writer.isOpened():
+        raise InputError(f"{path}: OpenCV could not open an MPEG-4 video writer; check that the "
+                         "folder is writable.")
+    try:
+        for frame in frames:
+            writer.write(np.ascontiguousarray(frame))
+    finally:
+        writer.release()
+    return path
+
+
 def write_image_folder(folder: str | Path, frames: np.ndarray, prefix: str = "frame") -> Path:
     """Write grayscale frames as PNGs ``{prefix}0000.png``, ``{prefix}0001.png``, ….
 

@@ -36,6 +36,10 @@ class Movement:
     time : (T,) s.
     length : (T,) mm, arc length of each frame's backbone.
     preset : the model's name.
+    bend_s : (T,) mm, reach only — the true bend point: arc length from the base (elongated
+        proximal segments included) of the centre of the curvature's rise; NaN for presets
+        without one (curl, swing). It lies at the base in the first frame and at the tip in
+        the last.
     """
 
     backbone: np.ndarray
@@ -43,6 +47,7 @@ class Movement:
     time: np.ndarray
     length: np.ndarray
     preset: str
+    bend_s: np.ndarray | None = None
 
 
 def radius_profile(n: int, base_radius: float = 12.0, taper: float = 1 / 9) -> np.ndarray:
@@ -137,6 +142,7 @@ def make_movement(
     jitter = 1.0 + 0.1 * rng.uniform(-1, 1, size=4)
     phase = rng.uniform(0, 2 * np.pi)
     seg = np.full((T, n_points - 1), length / (n_points - 1))
+    bend_u = np.full(T, np.nan)  # the bend point in rest arc length / length (reach only)
 
     if preset == "reach":
         u_b = 0.05 + 0.95 * _smoothstep(tau)  # bend point, minimum-jerk, base → tip
@@ -146,6 +152,7 @@ def make_movement(
         k2 = 0.12 * k1 * np.sin(np.pi * u + phase) * jitter[1]  # mild torsion / out of plane
         strain = elongation * _smoothstep(tau) * (1.0 - distal)  # proximal part lengthens
         seg = seg * (1.0 + strain)
+        bend_u = u_b[:, 0]
     elif preset == "curl":
         grow = _smoothstep(tau)
         k1 = grow * (2.2 / length) * 2 * np.pi * u**1.5 * jitter[0]
@@ -169,10 +176,15 @@ def make_movement(
         backbone = np.stack(frames)
     else:
         backbone = integrate_bishop(k1, k2, seg, base, direction, bend)
+    s_nodes = np.concatenate([np.zeros((T, 1)), np.cumsum(seg, axis=1)], axis=1)
+    u_nodes = np.linspace(0.0, 1.0, n_points)
+    bend_s = np.array([np.interp(bend_u[f], u_nodes, s_nodes[f]) if np.isfinite(bend_u[f])
+                       else np.nan for f in range(T)])
     return Movement(
         backbone=backbone,
         radius=radius_profile(n_points, base_radius, taper),
         time=np.arange(T) / fps,
         length=seg.sum(axis=1),
         preset=preset,
+        bend_s=bend_s,
     )
