@@ -367,6 +367,12 @@ def _bend_one(s, kappa, tangent, position, ok, ok_k, length, h_b, params):
     Wl_, Wr_ = jnp.where(split, Wl, 1.0), jnp.where(split, Wr, 1.0)
     best = jnp.argmax(jnp.where(split, Sl**2 / Wl_ + Sr**2 / Wr_, -jnp.inf))
     c = 0.5 * (sf[best] + sf[best + 1])
+    # the whole arm must show a rise too: a curve bent evenly (a circle) has none, wherever
+    # rounding puts its best split (near an end, the local levels below can look distinct)
+    k_lo, k_hi = Sl[best] / Wl_[best], Sr[best] / Wr_[best]
+    rises = ((k_hi - k_lo) * length >= params.bend_min_turning) & (
+        k_hi >= params.bend_min_ratio * k_lo
+    )
 
     # 2. The centre of the rise, by turning angles (module docstring).
     zone, need = params.bend_zone * h_b, params.bend_min_part * h_b
@@ -390,6 +396,7 @@ def _bend_one(s, kappa, tangent, position, ok, ok_k, length, h_b, params):
     # A fixed point: the zone is centred on the bend it measures (near an end it is not).
     enough = enough & (jnp.abs(c_new - c) <= 0.1 * zone)
     c = c_new
+    distinct = distinct & rises
     keep = distinct & enough
     point = _interp(c, sf, jnp.where(ok[:, None], position, 0.0)[fill])
     flags = _bit(~distinct, "no_bend") | _bit(distinct & ~enough, "bend_at_end")

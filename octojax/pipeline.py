@@ -347,5 +347,9 @@ def track_config(config_path: str | Path, out: str | Path, progress: Progress | 
         for path in write_pyramid_pictures(result.segmentations, result.names, out):
             files[path.stem] = path
     if report:
-        files |= write_report(out, progress=progress)
+        try:
+            files |= write_report(out, progress=progress)
+        except Exception as err:  # the results are on disk: a failed picture must not lose them
+            log.warning("the report failed (%s: %s); the results are written, and `octojax "
+                        "report %s` tries the pictures again", type(err).__name__, err, out)
     return result, files

@@ -130,21 +130,6 @@ def overlay_frame(image: np.ndarray, mask: np.ndarray | None, points: np.ndarray
     return out
 
 
-def overlay_video(video: np.ndarray, masks: np.ndarray | None, points: np.ndarray,
-                  valid: np.ndarray, frames: np.ndarray | None = None, name: str = "",
-                  reasons: list[list[str]] | None = None) -> np.ndarray:
-    """:func:`overlay_frame` for every frame of one view: video (T, H, W), masks (T, H, W),
-    points (T, N, 2), valid (T, N); ``frames`` (T,) the frame numbers printed; ``reasons``
-    per frame. Returns (T, H, W, 3) BGR uint8."""
-    T = video.shape[0]
-    frames = np.arange(T) if frames is None else frames
-    return np.stack([
-        overlay_frame(video[t], None if masks is None else masks[t], points[t], valid[t],
-                      f"{name}  frame {int(frames[t])}",
-                      "; ".join(reasons[t]) if reasons else "")
-        for t in range(T)])
-
-
 def side_by_side(videos: list[np.ndarray]) -> np.ndarray:
     """Views next to each other: a list of (T, H, W, 3) → (T, H, ΣW, 3); views of another
     height are scaled to the first's."""

@@ -23,6 +23,7 @@ import base64
 import html
 import json
 import logging
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -217,7 +218,7 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     """
     from octojax import viz
     from octojax.analysis import kinematics
-    from octojax.io.video import write_colour_video
+    from octojax.io.video import colour_video_writer
     from octojax.metrics import evaluate
 
     progress = _noop if progress is None else progress
@@ -236,19 +237,24 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     files: dict[str, Path] = {}
     step()  # overlays
     videos, video_note = _videos(run, res["masks"])
-    per_view = []
-    for v in range(V):
-        view_reasons = [[r for r in rs if r.startswith(f"{names[v]}:") or r.startswith("3d:")]
-                        for rs in reasons]
-        per_view.append(viz.overlay_video(videos[v], res["masks"][v], res["points2d"][v],
-                                          res["valid2d"][v], res["frame"], names[v],
-                                          view_reasons))
-        if overlays:
-            files[f"overlay_{names[v]}"] = write_colour_video(out / f"overlay_{names[v]}.mp4",
-                                                              per_view[-1], fps)
-    if overlays:
-        files["overlay_all"] = write_colour_video(out / "overlay_all.mp4",
-                                                  viz.side_by_side(per_view), fps)
+    view_reasons = [[[r for r in rs if r.startswith(f"{name}:") or r.startswith("3d:")]
+                     for rs in reasons] for name in names]
+
+    def overlay(v: int, t: int) -> np.ndarray:
+        return viz.overlay_frame(videos[v, t], res["masks"][v, t], res["points2d"][v, t],
+                                 res["valid2d"][v, t], f"{names[v]}  frame {res['frame'][t]}",
+                                 "; ".join(view_reasons[v][t]))
+
+    if overlays:  # frame by frame: a long recording's overlays never sit in memory
+        paths = [out / f"overlay_{name}.mp4" for name in names] + [out / "overlay_all.mp4"]
+        with ExitStack() as stack:
+            writers = [stack.enter_context(colour_video_writer(p, fps)) for p in paths]
+            for t in range(T):
+                views = [overlay(v, t) for v in range(V)]
+                for write, frame in zip(writers[:-1], views, strict=True):
+                    write(frame)
+                writers[-1](viz.side_by_side([f[None] for f in views])[0])
+        files |= {p.stem: p for p in paths}
 
     step()
     truth_arrays = dict(np.load(truth)) if truth is not None else None
@@ -286,7 +292,7 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     else:
         accuracy = None
     sheet = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(sheet_frames, T))})
-    sheet_img = np.concatenate([np.concatenate([per_view[v][t] for t in sheet], axis=1)
+    sheet_img = np.concatenate([np.concatenate([overlay(v, t) for t in sheet], axis=1)
                                 for v in range(V)], axis=0)
     shrink = min(1.0, 1100 / sheet_img.shape[1])  # the page's width
     if shrink < 1.0:

@@ -8,6 +8,7 @@ decode, or a folder of images sorted by name.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -79,31 +80,43 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     return path
 
 
-def write_colour_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
-    """Write colour frames (T, H, W, 3) BGR uint8 as an ``.mp4`` (MPEG-4 Part 2, the codec
-    OpenCV's wheels carry; VLC, mpv, QuickTime and Windows players read it). For pictures
-    (overlays), not for data: it is lossy."""
+@contextmanager
+def colour_video_writer(path: str | Path, fps: float):
+    """``with colour_video_writer(path, fps) as write: write(frame)`` — colour frames
+    (H, W, 3) BGR uint8, one at a time, into an ``.mp4`` (MPEG-4 Part 2, the codec OpenCV's
+    wheels carry; VLC, mpv, QuickTime and Windows players read it). For pictures (overlays),
+    not data: it is lossy. The size is the first frame's."""
     path = Path(path)
-    frames = np.asarray(frames)
     if path.suffix.lower() != ".mp4":
-        raise InputError(f"{path}: write_colour_video writes .mp4 files; use a .mp4 suffix.")
-    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or not len(frames):
-        raise InputError(f"{path}: frames must be a non-empty (T, H, W, 3) uint8 array, got "
-                         f"{frames.dtype} {frames.shape}.")
+        raise InputError(f"{path}: colour videos are written as .mp4; use a .mp4 suffix.")
     if not (math.isfinite(fps) and fps > 0):
         raise InputError(f"{path}: fps must be a positive number, got {fps!r}.")
-    _, h, w, _ = frames.shape
-    path.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if not writer.isOpened():
-        raise InputError(f"{path}: OpenCV could not open an MPEG-4 video writer; check that the "
-                         "folder is writable.")
+    state = {}
+
+    def write(frame: np.ndarray) -> None:
+        frame = np.asarray(frame)
+        if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
+            raise InputError(f"{path}: frames must be (H, W, 3) uint8, got {frame.dtype} "
+                             f"{frame.shape}.")
+        if "writer" not in state:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            h, w = frame.shape[:2]
+            state["writer"] = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"),
+                                              float(fps), (w, h))
+            state["size"] = (h, w)
+            if not state["writer"].isOpened():
+                raise InputError(f"{path}: OpenCV could not open an MPEG-4 video writer; check "
+                                 "that the folder is writable.")
+        if frame.shape[:2] != state["size"]:
+            raise InputError(f"{path}: frame of {frame.shape[:2]} in a video of "
+                             f"{state['size']}.")
+        state["writer"].write(np.ascontiguousarray(frame))
+
     try:
-        for frame in frames:
-            writer.write(np.ascontiguousarray(frame))
+        yield write
     finally:
-        writer.release()
-    return path
+        if "writer" in state:
+            state["writer"].release()
 
 
 def write_image_folder(folder: str | Path, frames: np.ndarray, prefix: str = "frame") -> Path:

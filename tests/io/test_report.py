@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import pickle
 import re
 
 import cv2
@@ -66,6 +67,7 @@ def result_dir(tmp_path_factory):
                     reasons=reasons, names=("cam0", "cam1"))
     write_result(result, out, {"videos": paths, "calibration": "calibration.toml",
                                "frames": None, "annotations": []})
+    out.joinpath("result.pkl").write_bytes(pickle.dumps(result))
     return out
 
 
@@ -144,3 +146,24 @@ def test_report_without_videos_and_with_truth(result_dir, tmp_path, capsys):
     assert "<h2>Accuracy against the ground truth</h2>" in page
     assert not list(copy.glob("overlay_*.mp4"))
     assert json.loads((copy / "run.json").read_text()) == run  # run.json untouched
+
+
+def test_a_failed_report_keeps_the_results(result_dir, tmp_path, monkeypatch, caplog):
+    """`octojax track`: the numbers are written first; a report that fails is a warning."""
+    import types
+
+    import octojax.io.report
+    import octojax.pipeline
+
+    result = pickle.loads((result_dir / "result.pkl").read_bytes())
+    config = types.SimpleNamespace(to_dict=lambda: {})
+    monkeypatch.setattr(octojax.pipeline, "load_config", lambda path: config)
+    monkeypatch.setattr(octojax.pipeline, "run", lambda config, progress=None: result)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no fonts")
+
+    monkeypatch.setattr(octojax.io.report, "write_report", broken)
+    _, files = octojax.pipeline.track_config("config.toml", tmp_path / "out")
+    assert (tmp_path / "out" / "backbone3d.npz").is_file() and "report" not in files
+    assert "the report failed (RuntimeError: no fonts)" in caplog.text
