@@ -80,20 +80,26 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
     return files
 
 
-def read_result(out_dir: str | Path) -> dict[str, np.ndarray]:
-    """The arrays of a result folder: points3d, valid3d, reprojection_error, time, frame,
-    flags3d, points2d, valid2d, flags2d, masks."""
-    out = Path(out_dir)
+def _read_backbone_files(out: Path) -> dict[str, np.ndarray]:
+    """backbone3d.npz and backbone2d.npz of a result folder, under read_result's names."""
     if not (out / "backbone3d.npz").is_file():
         raise InputError(f"{out}: no backbone3d.npz here; is this an `octojax track --out` "
                          "folder?")
     b3 = read_npz(out / "backbone3d.npz", required=("points", "valid", "time", "frame"))
     b2 = read_npz(out / "backbone2d.npz", required=("points", "valid"))
-    m = read_npz(out / "silhouettes.npz", required=("masks",))
     return {"points3d": b3["points"], "valid3d": b3["valid"],
-            "reprojection_error": b3["reprojection_error"], "time": b3["time"],
-            "frame": b3["frame"], "flags3d": b3["flags"], "points2d": b2["points"],
-            "valid2d": b2["valid"], "flags2d": b2["flags"], "masks": m["masks"]}
+            "reprojection_error": b3.get("reprojection_error"), "time": b3["time"],
+            "frame": b3["frame"], "flags3d": b3.get("flags"), "points2d": b2["points"],
+            "valid2d": b2["valid"], "flags2d": b2.get("flags")}
+
+
+def read_result(out_dir: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of a result folder: points3d, valid3d, reprojection_error, time, frame,
+    flags3d, points2d, valid2d, flags2d, masks."""
+    out = Path(out_dir)
+    arrays = _read_backbone_files(out)
+    arrays["masks"] = read_npz(out / "silhouettes.npz", required=("masks",))["masks"]
+    return arrays
 
 
 def read_backbones(source) -> dict:
@@ -108,16 +114,9 @@ def read_backbones(source) -> dict:
     keys = ("points3d", "valid3d", "reprojection_error", "time", "frame", "points2d", "valid2d")
     if isinstance(source, str | Path):
         out = Path(source)
-        if not (out / "backbone3d.npz").is_file():
-            raise InputError(f"{out}: no backbone3d.npz here; is this an `octojax track --out` "
-                             "folder?")
-        b3 = read_npz(out / "backbone3d.npz", required=("points", "valid", "time", "frame"))
-        b2 = read_npz(out / "backbone2d.npz", required=("points", "valid"))
+        arrays = _read_backbone_files(out)
         run_path = out / "run.json"
         run = json.loads(run_path.read_text()) if run_path.is_file() else {}
-        arrays = {"points3d": b3["points"], "valid3d": b3["valid"],
-                  "reprojection_error": b3.get("reprojection_error"), "time": b3["time"],
-                  "frame": b3["frame"], "points2d": b2["points"], "valid2d": b2["valid"]}
         names = run.get("cameras")
     elif isinstance(source, dict):
         arrays, names, run = dict(source), source.get("names"), source.get("run", {})
