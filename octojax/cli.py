@@ -88,23 +88,16 @@ class _Progress:
 
 
 def _print_evaluation(report: dict, names) -> None:
-    b3, tip, base, length = (report[k] for k in ("backbone3d", "tip", "base", "length"))
+    from octojax.metrics import accuracy_tables
+
+    rows3d, rows2d = accuracy_tables(report, names)
     print(f"\n3D backbone accuracy over {report['frames']} frames (world units = mm):")
-    _print_table(
-        [("backbone, median", f"{b3['median']:.2f}", f"{b3['median_percent']:.2f}"),
-         ("backbone, 95th percentile", f"{b3['p95']:.2f}", f"{b3['p95_percent']:.2f}"),
-         ("tip, median", f"{tip['median']:.2f}", f"{tip['median_percent']:.2f}"),
-         ("base, median", f"{base['median']:.2f}", f"{base['median_percent']:.2f}"),
-         ("length error, median", f"{length['median']:.2f}", f"{length['median_percent']:.2f}")],
-        ("error", "mm", "% of arm length"))
+    _print_table(rows3d, ("error", "mm", "% of arm length"))
     print(f"\nvalid frames {100 * report['valid_frames']:.1f} %, valid points "
           f"{100 * report['valid_points']:.1f} %")
-    if "backbone2d" in report:
-        rows = [(names[v] if v < len(names) else f"view {v}", f"{e['median']:.2f}",
-                 f"{e['p95']:.2f}", f"{report['iou'][v]:.3f}" if "iou" in report else "-")
-                for v, e in enumerate(report["backbone2d"])]
+    if rows2d:
         print()
-        _print_table(rows, ("view", "2D median (px)", "2D p95 (px)", "silhouette IoU"))
+        _print_table(rows2d, ("view", "2D median (px)", "2D p95 (px)", "silhouette IoU"))
 
 
 def _print_timings(timings: dict) -> None:

@@ -133,3 +133,20 @@ def evaluate(result: dict, truth: dict) -> dict:
         out["iou"] = [float(np.mean(mask_iou(result["masks"][v], tm[v])))
                       for v in range(tm.shape[0])]
     return out
+
+
+def accuracy_tables(report: dict, names) -> tuple[list[tuple], list[tuple]]:
+    """:func:`evaluate`'s figures as table rows, for the CLI and the report: the 3D rows
+    (error, world units, % of arm length) and the per-view 2D rows (view, 2D median px,
+    2D p95 px, silhouette IoU; empty without 2D figures)."""
+    b3, tip, base, length = (report[k] for k in ("backbone3d", "tip", "base", "length"))
+    rows3d = [("backbone, median", f"{b3['median']:.2f}", f"{b3['median_percent']:.2f}"),
+              ("backbone, 95th percentile", f"{b3['p95']:.2f}", f"{b3['p95_percent']:.2f}"),
+              ("tip, median", f"{tip['median']:.2f}", f"{tip['median_percent']:.2f}"),
+              ("base, median", f"{base['median']:.2f}", f"{base['median_percent']:.2f}"),
+              ("length error, median", f"{length['median']:.2f}",
+               f"{length['median_percent']:.2f}")]
+    rows2d = [(names[v] if v < len(names) else f"view {v}", f"{e['median']:.2f}",
+               f"{e['p95']:.2f}", f"{report['iou'][v]:.3f}" if "iou" in report else "-")
+              for v, e in enumerate(report.get("backbone2d", []))]
+    return rows3d, rows2d

@@ -154,21 +154,14 @@ def _inputs_html(run: dict) -> str:
 
 
 def _accuracy_html(report: dict, names) -> str:
-    b3, tip, base, length = (report[k] for k in ("backbone3d", "tip", "base", "length"))
-    rows = [("backbone, median", f"{b3['median']:.2f}", f"{b3['median_percent']:.2f}"),
-            ("backbone, 95th percentile", f"{b3['p95']:.2f}", f"{b3['p95_percent']:.2f}"),
-            ("tip, median", f"{tip['median']:.2f}", f"{tip['median_percent']:.2f}"),
-            ("base, median", f"{base['median']:.2f}", f"{base['median_percent']:.2f}"),
-            ("length error, median", f"{length['median']:.2f}",
-             f"{length['median_percent']:.2f}")]
-    out = _table(rows, ("3D error", "world units", "% of arm length"))
+    from octojax.metrics import accuracy_tables
+
+    rows3d, rows2d = accuracy_tables(report, names)
+    out = _table(rows3d, ("3D error", "world units", "% of arm length"))
     out += (f"<p>valid frames {100 * report['valid_frames']:.1f} %, valid points "
             f"{100 * report['valid_points']:.1f} % over {report['frames']} frames</p>")
-    if "backbone2d" in report:
-        rows = [(names[v] if v < len(names) else f"view {v}", f"{e['median']:.2f}",
-                 f"{e['p95']:.2f}", f"{report['iou'][v]:.3f}" if "iou" in report else "-")
-                for v, e in enumerate(report["backbone2d"])]
-        out += _table(rows, ("view", "2D median (px)", "2D p95 (px)", "silhouette IoU"))
+    if rows2d:
+        out += _table(rows2d, ("view", "2D median (px)", "2D p95 (px)", "silhouette IoU"))
     return out
 
 
