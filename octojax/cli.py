@@ -138,6 +138,34 @@ def cmd_track(args) -> int:
     return 0
 
 
+def cmd_annotate(args) -> int:
+    import webbrowser
+
+    from octojax.io.annotate import AnnotationServer, AnnotationSession
+
+    print(f"octojax annotate: reading {args.config} and building each view's SWA pyramid …")
+    session = AnnotationSession(args.config, progress=_Progress())
+    for text in session.warnings:
+        print(f"octojax annotate: warning: {text}", file=sys.stderr)
+    for view in session.views:
+        if view.error is not None:
+            print(f"octojax annotate: error: {view.error}", file=sys.stderr)
+    server = AnnotationServer(session, port=args.port)
+    print(f"octojax annotate: serving {args.config} on {server.url} (this machine only); "
+          "Ctrl-C stops")
+    for view, url in zip(session.views, server.view_urls(), strict=True):
+        print(f"  {view.name}: {url}")
+    if args.browser:
+        webbrowser.open(server.view_urls()[0])
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    print("octojax annotate: stopped; " + ("the config holds the saved annotations" if
+                                            server.saved.is_set() else "nothing was saved"))
+    return 0
+
+
 def cmd_report(args) -> int:
     from octojax.io.report import write_report
 
@@ -399,6 +427,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="skip the pictures and report.html (`octojax report DIR` makes them "
                          "later)")
     tr.set_defaults(func=cmd_track)
+
+    an = sub.add_parser("annotate", help="the two user actions of every view in a browser "
+                                         "(segments, base and tip polygons), saved into a config")
+    an.add_argument("config", type=Path, help="the run's TOML config ([[annotation]] tables "
+                                              "may be missing: they are written)")
+    an.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    an.add_argument("--no-browser", dest="browser", action="store_false",
+                    help="only print the page's address")
+    an.set_defaults(func=cmd_annotate)
 
     rp = sub.add_parser("report", help="pictures, kinematics and report.html of a result folder")
     rp.add_argument("dir", type=Path, help="an `octojax track --out` folder")

@@ -153,8 +153,11 @@ def _path_list(value, where: str, path: Path, base: Path) -> tuple[Path, ...]:
     return tuple((base / v) for v in value)
 
 
-def load_config(path: str | Path) -> Config:
-    """Read and validate a run config (TOML). Raises :class:`InputError` naming the key."""
+def load_config(path: str | Path, annotations: bool = True) -> Config:
+    """Read and validate a run config (TOML). Raises :class:`InputError` naming the key.
+
+    ``annotations=False`` skips the [[annotation]] tables (``Config.annotations`` is empty):
+    for ``octojax annotate``, which writes them."""
     from octojax.reconstruct import ReconstructionParams
     from octojax.segment import SWAParams, segmentation_params
     from octojax.skeleton import BackboneParams
@@ -193,31 +196,8 @@ def load_config(path: str | Path) -> Config:
                              f" < stop; got {frames!r}.")
         frames = (frames[0], frames[1])
 
-    notes = doc.get("annotation")
-    if not isinstance(notes, list) or not notes:
-        raise InputError(f"{path}: one [[annotation]] table per view is required (clicks and "
-                         "the proximal and distal polygons).")
-    if len(notes) != len(videos):
-        raise InputError(f"{path}: {len(videos)} videos but {len(notes)} [[annotation]] tables;"
-                         " give one per view, in the same order.")
-    annotations = []
-    for v, t in enumerate(notes):
-        where = f"annotation[{v}]"
-        _check_keys(t, {"level", "clicks", "proximal_polygon", "distal_polygon"}, where, path)
-        for key in ("proximal_polygon", "distal_polygon"):
-            if key not in t:
-                raise InputError(f"{path}: {where} needs `{key}`.")
-        level = t.get("level", "auto")
-        if not (level == "auto" or (isinstance(level, int) and not isinstance(level, bool)
-                                    and level >= 1)):
-            raise InputError(f"{path}: {where}.level must be \"auto\" or a pyramid level ≥ 1; got "
-                             f"{level!r}.")
-        clicks = (_points(t["clicks"], f"{where}.clicks", path, 3, 1) if "clicks" in t
-                  else np.zeros((0, 3)))
-        annotations.append(ViewAnnotation(
-            level, clicks,
-            _points(t["proximal_polygon"], f"{where}.proximal_polygon", path, 2, 3),
-            _points(t["distal_polygon"], f"{where}.distal_polygon", path, 2, 3)))
+    annotations = (read_annotations(doc, len(videos), path) if annotations
+                   else ())
 
     seg = dict(doc.get("segmentation", {}))
     seg_types = SEGMENTATION_KEYS | _stage_keys(SWAParams)
@@ -249,5 +229,35 @@ def load_config(path: str | Path) -> Config:
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
     return Config(videos, base / rec["calibration"], None if fps is None else float(fps), frames,
-                  tuple(annotations), masks, segmentation, skeleton, backbone, temporal,
+                  annotations, masks, segmentation, skeleton, backbone, temporal,
                   reconstruction, path)
+
+
+def read_annotations(doc: dict, n_views: int, path: Path) -> tuple[ViewAnnotation, ...]:
+    """The [[annotation]] tables of a parsed config ``doc``, one per view, validated."""
+    notes = doc.get("annotation")
+    if not isinstance(notes, list) or not notes:
+        raise InputError(f"{path}: one [[annotation]] table per view is required (clicks and "
+                         "the proximal and distal polygons).")
+    if len(notes) != n_views:
+        raise InputError(f"{path}: {n_views} videos but {len(notes)} [[annotation]] tables;"
+                         " give one per view, in the same order.")
+    out = []
+    for v, t in enumerate(notes):
+        where = f"annotation[{v}]"
+        _check_keys(t, {"level", "clicks", "proximal_polygon", "distal_polygon"}, where, path)
+        for key in ("proximal_polygon", "distal_polygon"):
+            if key not in t:
+                raise InputError(f"{path}: {where} needs `{key}`.")
+        level = t.get("level", "auto")
+        if not (level == "auto" or (isinstance(level, int) and not isinstance(level, bool)
+                                    and level >= 1)):
+            raise InputError(f"{path}: {where}.level must be \"auto\" or a pyramid level ≥ 1; got "
+                             f"{level!r}.")
+        clicks = (_points(t["clicks"], f"{where}.clicks", path, 3, 1) if "clicks" in t
+                  else np.zeros((0, 3)))
+        out.append(ViewAnnotation(
+            level, clicks,
+            _points(t["proximal_polygon"], f"{where}.proximal_polygon", path, 2, 3),
+            _points(t["distal_polygon"], f"{where}.distal_polygon", path, 2, 3)))
+    return tuple(out)

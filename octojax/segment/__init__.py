@@ -21,6 +21,7 @@ from octojax.segment.pyramid import (
     auto_level,
     build_pyramid,
     labels,
+    propose_level,
     silhouettes,
 )
 from octojax.segment.video import (
@@ -46,6 +47,7 @@ __all__ = [
     "interpolation",
     "labels",
     "normalized_saliency",
+    "propose_level",
     "saliency",
     "segment_video",
     "segmentation_params",

@@ -148,3 +148,40 @@ def auto_level(pyramid: Pyramid, clicks) -> int:
         ids = lv.parent[ids]
         scores.append(float(np.mean(lv.gamma[ids] * np.cbrt(np.maximum(lv.volume[ids], 0)))))
     return int(np.argmin(scores)) + 1
+
+
+
+def propose_level(pyramid: Pyramid, moving, clicks) -> int:
+    """An automatic choice of the level *(ours)*: the one whose clicked segments best cover
+    where the video moves.
+
+    moving (T, H, W) bool at the pyramid's size: the moving region (e.g.
+    :func:`octojax.proposals.motion_masks`); clicks (K, 3) (x, y, frame) in the pyramid's
+    pixels, surely inside the arm. Returns the level at which the union of the clicked
+    segments has the highest IoU with ``moving`` (the finest of equals): finer levels hold
+    pieces of the arm, coarser ones spill into the background, which never moves. Unlike
+    :func:`auto_level` it does not need the arm's boundary to be its most salient one; on the
+    synthetic reach it chose the level of the best true IoU in both views where auto_level
+    failed in one (see tests/io/test_annotate.py).
+    """
+    moving = np.asarray(moving, bool)
+    if moving.shape != pyramid.shape:
+        raise InputError(f"`moving` must have the pyramid's shape {pyramid.shape}; got "
+                         f"{moving.shape}.")
+    if pyramid.n_levels == 0:
+        raise InputError("the pyramid has no levels above the voxels.")
+    T, H, W = pyramid.shape
+    c = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int)
+    if len(c) == 0:
+        raise InputError("`clicks` is empty; give at least one point inside the arm.")
+    ids = (c[:, 2] * H + c[:, 1]) * W + c[:, 0]  # the clicked voxels, traced up
+    lab = np.arange(T * H * W, dtype=np.int32)
+    flat = moving.ravel()
+    scores = []
+    for lv in pyramid.levels:
+        lab, ids = lv.parent[lab], lv.parent[ids]
+        chosen = np.zeros(len(lv.gamma), bool)  # padded: covers every parent id
+        chosen[ids] = True
+        sil = chosen[lab]
+        scores.append(np.sum(sil & flat) / max(np.sum(sil | flat), 1))
+    return int(np.argmax(scores)) + 1

@@ -64,7 +64,9 @@ class VideoSegmentation:
     clicks: np.ndarray
 
 
-def _windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
+def windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
+    """The [start, stop) frames of each pyramid over T frames (one window when ``window`` is
+    0 or at least T)."""
     if not window or window >= T:
         return [(0, T)]
     step = window - overlap
@@ -72,6 +74,22 @@ def _windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
     if starts[-1] + window < T:
         starts.append(T - window)
     return [(a, a + window) for a in starts]
+
+
+def downscale(video: np.ndarray, scale: float) -> tuple[np.ndarray, float, float]:
+    """The (T, h, w) video the pyramid is built on (each frame resized by ``scale``) and the
+    factors (sx, sy) that take video pixels to its pixels (x_small = sx · x)."""
+    T, H, W = video.shape
+    w, h = max(round(W * scale), 2), max(round(H * scale), 2)
+    small = _resize(video, (w, h), cv2.INTER_AREA) if (w, h) != (W, H) else video
+    return small, (w - 1) / max(W - 1, 1), (h - 1) / max(H - 1, 1)
+
+
+def upscale(masks: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Silhouettes (T, h, w) bool at the pyramid's size → (T, H, W) bool, size = (W, H)."""
+    if masks.shape[1:] == (size[1], size[0]):
+        return np.asarray(masks, bool)
+    return _resize(np.asarray(masks, np.float32), size, cv2.INTER_LINEAR) > 0.5
 
 
 def _resize(frames: np.ndarray, size: tuple[int, int], interpolation) -> np.ndarray:
@@ -98,18 +116,17 @@ def segment_video(video, clicks, level: int | str = "auto",
               | (clicks[:, 1] > H - 1) | (clicks[:, 2] < 0) | (clicks[:, 2] > T - 1)):
         raise InputError(f"a click lies outside the {W}×{H} video of {T} frames: "
                          f"{clicks.tolist()}.")
-    w, h = max(round(W * params.scale), 2), max(round(H * params.scale), 2)
-    small = _resize(video, (w, h), cv2.INTER_AREA) if (w, h) != (W, H) else video
-    sx, sy = (w - 1) / max(W - 1, 1), (h - 1) / max(H - 1, 1)
-    windows = _windows(T, params.window, params.overlap)
+    small, sx, sy = downscale(video, params.scale)
+    h, w = small.shape[1:]
+    spans = windows(T, params.window, params.overlap)
     first = int(np.min(np.round(clicks[:, 2])))
-    k0 = next(k for k, (a, b) in enumerate(windows) if a <= first < b)
-    order = list(range(k0, len(windows))) + list(range(k0 - 1, -1, -1))
+    k0 = next(k for k, (a, b) in enumerate(spans) if a <= first < b)
+    order = list(range(k0, len(spans))) + list(range(k0 - 1, -1, -1))
     soft = np.zeros((T, h, w), bool)  # the chosen segments, per frame, at the small size
     done = np.zeros(T, bool)
-    levels, n_segments = [0] * len(windows), [0] * len(windows)
+    levels, n_segments = [0] * len(spans), [0] * len(spans)
     for step, k in enumerate(order):
-        a, b = windows[k]
+        a, b = spans[k]
         pyr = build_pyramid(small[a:b], params.swa)
         if pyr.n_levels == 0:
             raise InputError(f"frames {a}–{b} do not coarsen (too small or without "
@@ -131,10 +148,8 @@ def segment_video(video, clicks, level: int | str = "auto",
         if step == 0:
             first_pyramid, first_clicks = pyr, local
         if progress is not None:
-            progress("segmentation windows", step + 1, len(windows))
-    masks = (_resize(soft.astype(np.float32), (W, H), cv2.INTER_LINEAR) > 0.5
-             if (w, h) != (W, H) else soft)
-    return VideoSegmentation(masks, levels, windows, n_segments, k0, first_pyramid,
+            progress("segmentation windows", step + 1, len(spans))
+    return VideoSegmentation(upscale(soft, (W, H)), levels, spans, n_segments, k0, first_pyramid,
                              first_clicks)
 
 

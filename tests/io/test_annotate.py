@@ -1,0 +1,283 @@
+"""`octojax annotate`: the session (proposals, edits, bad input, saving) and, in a real headless
+Chromium driven by Playwright, the page from the first look to `octojax track`."""
+
+import json
+import os
+import shutil
+import urllib.error
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+import tomlkit
+
+from octojax.errors import InputError
+from octojax.io.annotate import AnnotationServer, AnnotationSession
+from octojax.io.config import load_config
+from octojax.io.scene import write_scene
+from octojax.synth import make_scene
+
+HEADER = "# a comment the annotator must keep"
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Rendered in float32, as `octojax synth` renders it (the suite runs in float64)."""
+    import jax
+
+    x64 = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", False)
+    try:
+        return make_scene("reach", "easy", views=2, frames=10, size=(320, 240), seed=0)
+    finally:
+        jax.config.update("jax_enable_x64", x64)
+
+
+def _fresh_config(scene, folder):
+    """The scene's recording as a user has it before annotating: no [[annotation]] tables."""
+    files = write_scene(scene, folder)
+    cfg = files["config"]
+    doc = tomlkit.parse(cfg.read_text())
+    doc.remove("annotation")
+    doc["recording"]["fps"].comment("frames per second, kept by the annotator")
+    cfg.write_text(HEADER + "\n" + tomlkit.dumps(doc))
+    return cfg
+
+
+def _session(cfg) -> AnnotationSession:
+    """A session built as `octojax annotate` builds it: in float32 (the CLI's precision; SWA's
+    segments on this scene change with the rounding)."""
+    import jax
+
+    x64 = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", False)
+    try:
+        return AnnotationSession(cfg)
+    finally:
+        jax.config.update("jax_enable_x64", x64)
+
+
+@pytest.fixture(scope="module")
+def session(scene, tmp_path_factory):
+    return _session(_fresh_config(scene, tmp_path_factory.mktemp("annotate")))
+
+
+def _inside(polygon, point) -> float:
+    """Signed distance (px) of a point to a polygon, positive inside."""
+    return cv2.pointPolygonTest(np.asarray(polygon, np.float32).reshape(-1, 1, 2),
+                                (float(point[0]), float(point[1])), True)
+
+
+def test_proposals_fill_every_view(session, scene):
+    """A fresh config: each view starts from the automatic proposal — a level in range,
+    clicks inside the true arm, the true base inside/near the proximal polygon in every frame
+    and nearer it than the distal one, and the true tip nearer the distal polygon in most
+    frames. (SWA's segment misses the thin tip, and in view 1 the curled arm of the first
+    frames; the distal polygon surrounds the silhouette's end, not the true tip.)"""
+    assert session.warnings == []
+    for v, view in enumerate(session.views):
+        assert view.error is None
+        st = session.state(v)
+        assert 1 <= st["level"] <= view.n_levels
+        assert st["chosen"] and st["note"].startswith("proposed")
+        for x, y, f in st["clicks"]:
+            assert scene.masks[v, int(f), int(round(y)), int(round(x))], (v, x, y, f)
+        a, b = view.window
+        prox, dist = st["proximal_polygon"], st["distal_polygon"]
+        tip_side = []
+        for f in range(a, b):
+            base, tip = scene.backbone2d[v, f, 0], scene.backbone2d[v, f, -1]
+            assert _inside(prox, base) > -6 and _inside(prox, base) > _inside(dist, base)
+            tip_side.append(_inside(dist, tip) > _inside(prox, tip))
+        assert np.mean(tip_side) > 0.5, (v, tip_side)
+
+
+def test_bad_edits_are_refused_and_nothing_is_written(session):
+    cfg = session.path
+    before = cfg.read_bytes()
+    state = session.state(0)
+    n = session.views[0].n_levels
+    with pytest.raises(InputError, match=f"level {n + 1} is out of range.*levels 1–{n}"):
+        session.update(0, {"level": n + 1})
+    with pytest.raises(InputError, match="outside the 320×240 image"):
+        session.update(0, {"clicks": [[400.0, 10.0, 3]]})
+    assert session.state(0) == state  # unchanged
+    session.update(0, {"distal_polygon": [[10.0, 10.0], [30.0, 12.0]]})
+    with pytest.raises(InputError, match="distal \\(tip\\) polygon has 2 points; draw at least 3"):
+        session.save()
+    with pytest.raises(InputError, match="draw at least 3"):
+        session.preview(0)
+    assert cfg.read_bytes() == before and not list(cfg.parent.glob(".*.tmp"))
+    session.propose(0)
+    assert session.state(0)["distal_polygon"] == state["distal_polygon"]
+
+
+def test_missing_video_shows_in_the_page_and_on_the_terminal(scene, tmp_path):
+    cfg = _fresh_config(scene, tmp_path)
+    (tmp_path / "cam1.avi").unlink()
+    before = cfg.read_bytes()
+    session = _session(cfg)
+    assert session.views[0].error is None
+    assert "cam1.avi: video not found" in session.views[1].error
+    logged = []
+    server = AnnotationServer(session, log=logged.append).start()
+    try:
+        info = json.loads(urllib.request.urlopen(f"{server.url}/api/session").read())
+        assert "video not found" in info["views"][1]["error"]
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(urllib.request.Request(f"{server.url}/api/save", b"{}",
+                                                          method="POST"))
+        assert err.value.code == 400
+        assert "not saved: " in json.loads(err.value.read())["error"]
+        assert any("video not found" in line for line in logged)
+    finally:
+        server.stop()
+    assert cfg.read_bytes() == before
+
+
+def _browser():
+    """Playwright with Debian's Chromium; skipped here without them, failed in CI."""
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        sync_playwright = None
+    if exe is None or sync_playwright is None:
+        why = ("headless Chromium is not installed (`apt-get install chromium`)" if exe is None
+               else "Playwright is not installed (`pip install playwright`)")
+        if os.environ.get("OCTOJAX_REQUIRE_CHROMIUM"):
+            pytest.fail(why)
+        pytest.skip(why)
+    return sync_playwright, exe
+
+
+def _best_level(view, scene, v):
+    """What the "user", who knows the truth, picks: the level whose segments under points
+    along the true backbone (every frame of the window) best match the true silhouettes."""
+    from octojax.segment.video import upscale
+
+    a, b = view.window
+    clicks = np.concatenate([np.c_[scene.backbone2d[v, f, 5:-5:10], np.full(9, f)]
+                             for f in range(a, b)])
+    truth = scene.masks[v, a:b]
+
+    def iou(level):
+        sil = upscale(np.isin(view.labels(level), view.chosen(level, clicks)), view.size)
+        return (sil & truth).sum() / (sil | truth).sum()
+
+    return max(range(1, view.n_levels + 1), key=iou)
+
+
+def _wait_level(page, level):
+    page.wait_for_function(f"document.getElementById('segments').dataset.level === '{level}'")
+
+
+def _annotate_in_page(page, session, scene, v, url, logged):
+    """One view as a user does it: the level, the arm's segments frame by frame, both
+    polygons. View 0 also tries a level out of range first."""
+    view = session.views[v]
+    page.goto(f"{url}/view/{v}")
+    page.wait_for_selector("body[data-ready='1']")
+    assert page.locator("#level-number").input_value() == str(session.state(v)["level"])
+    level = _best_level(view, scene, v)
+    other = 1 if level != 1 else 2
+    page.locator("#level").fill(str(other))  # the slider
+    _wait_level(page, other)
+    assert session.state(v)["level"] == other
+    if v == 0:  # a level out of range in the number box: refused, said in the page and terminal
+        page.locator("#level-number").fill(str(view.n_levels + 5))
+        page.locator("#level-number").dispatch_event("change")
+        page.wait_for_function("document.getElementById('status').className === 'error'")
+        page.wait_for_function(f"document.getElementById('level-number').value === '{other}'")
+        assert "out of range" in page.locator("#status").inner_text()
+        assert any("out of range" in line for line in logged)
+        assert session.state(v)["level"] == other
+    page.locator("#level-number").fill(str(level))
+    page.locator("#level-number").dispatch_event("change")
+    _wait_level(page, level)
+    assert session.state(v)["level"] == level
+    # segments: in each frame of the window, click the arm where its segment is not chosen yet
+    box = page.locator("#segments")
+    h, w = view.small.shape[1:]
+    scale = box.evaluate("c => c.clientWidth") / w  # CSS px per pyramid pixel
+    a, b = view.window
+    n_clicks = 0
+    for f in range(a, b):
+        page.locator("#frame").fill(str(f))
+        page.wait_for_function(f"document.getElementById('segments').dataset.frame === '{f}'")
+        lab = view.labels(level)[f - a]
+        for x, y in scene.backbone2d[v, f, 5:-5:15]:
+            xs, ys = int(round(x * view.sx)), int(round(y * view.sy))
+            if lab[ys, xs] in session.state(v)["chosen"]:
+                continue
+            before = len(session.state(v)["clicks"])
+            box.click(position={"x": (xs + 0.5) * scale, "y": (ys + 0.5) * scale})
+            page.wait_for_function("document.getElementById('level-info').textContent"
+                                   f".includes('· {before + 1} clicks')")
+            assert lab[ys, xs] in session.state(v)["chosen"]
+            n_clicks += 1
+    # both polygons: the corners of the region the truth's base / tip sweeps
+    for kind, corners in (("proximal", scene.annotations[v].proximal_polygon),
+                          ("distal", scene.annotations[v].distal_polygon)):
+        hull = cv2.convexHull(np.asarray(corners, np.float32))[:, 0]
+        page.click(f"#draw-{kind}")
+        canvas = page.locator("#composite")
+        k = canvas.evaluate("c => c.clientWidth") / view.size[0]
+        for cx, cy in hull:
+            canvas.click(position={"x": float(cx) * k, "y": float(cy) * k})
+        page.click("#finish")
+        page.wait_for_function(f"document.getElementById('draw-{kind}').className"
+                               ".indexOf('active') < 0")
+        drawn = np.asarray(session.state(v)[f"{kind}_polygon"])
+        assert len(drawn) == len(hull) and np.abs(drawn - hull).max() < 1.5
+    # the live preview of what is now chosen
+    page.wait_for_function("document.getElementById('preview-status').textContent"
+                           " === 'preview up to date'", timeout=240_000)
+    assert page.locator("#preview").evaluate("i => i.naturalWidth") == 3 * view.size[0]
+    return level, n_clicks
+
+
+def test_page_end_to_end_then_track(scene, session):
+    """In headless Chromium, in each view's page: change the level, click segments, draw both
+    polygons; save; the config then holds what was done and keeps its comments, and
+    `octojax track` tracks the recording from it. (The module's session, on its fresh config:
+    the tests before leave both as they were.)"""
+    from octojax.cli import main
+
+    sync_playwright, exe = _browser()
+    cfg = session.path
+    logged = []
+    server = AnnotationServer(session, log=logged.append).start()
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=exe, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.set_default_timeout(120_000)  # the first preview compiles the backbone stage
+            page_errors = []
+            page.on("pageerror", lambda err: page_errors.append(str(err)))
+            page.on("console", lambda m: m.type == "error" and "status of 400" not in m.text
+                    and page_errors.append(m.text))
+            done = [_annotate_in_page(page, session, scene, v, server.url, logged)
+                    for v in range(2)]
+            assert all(n >= 1 for _, n in done), done
+            page.click("#save")
+            page.wait_for_function("document.getElementById('status').className === 'ok'")
+            assert "saved the annotations of 2 views" in page.locator("#status").inner_text()
+            browser.close()
+        assert page_errors == []
+    finally:
+        server.stop()
+    text = cfg.read_text()
+    assert text.startswith(HEADER) and "frames per second, kept by the annotator" in text
+    config = load_config(cfg)
+    for v, note in enumerate(config.annotations):
+        final = session.state(v)
+        assert note.level == final["level"] == done[v][0]
+        np.testing.assert_allclose(note.clicks, final["clicks"])
+        np.testing.assert_allclose(note.proximal_polygon, final["proximal_polygon"])
+        np.testing.assert_allclose(note.distal_polygon, final["distal_polygon"])
+    out = cfg.parent / "result"
+    assert main(["track", str(cfg), "--out", str(out), "--no-report"]) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["valid_frames"] >= 0.8 * run["n_frames"], run["frames"]
