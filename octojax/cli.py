@@ -154,7 +154,7 @@ def cmd_annotate(args) -> int:
     print(f"octojax annotate: serving {args.config} on {server.url} (this machine only); "
           "Ctrl-C stops")
     for view, url in zip(session.views, server.view_urls(), strict=True):
-        print(f"  {view.name}: {url}")
+        print(f"  {view.name}: {url}", flush=True)
     if args.browser:
         webbrowser.open(server.view_urls()[0])
     try:

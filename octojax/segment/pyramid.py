@@ -160,9 +160,7 @@ def propose_level(pyramid: Pyramid, moving, clicks) -> int:
     pixels, surely inside the arm. Returns the level at which the union of the clicked
     segments has the highest IoU with ``moving`` (the finest of equals): finer levels hold
     pieces of the arm, coarser ones spill into the background, which never moves. Unlike
-    :func:`auto_level` it does not need the arm's boundary to be its most salient one; on the
-    synthetic reach it chose the level of the best true IoU in both views where auto_level
-    failed in one (see tests/io/test_annotate.py).
+    :func:`auto_level` it does not need the arm's boundary to be its most salient one.
     """
     moving = np.asarray(moving, bool)
     if moving.shape != pyramid.shape:
@@ -174,6 +172,8 @@ def propose_level(pyramid: Pyramid, moving, clicks) -> int:
     c = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int)
     if len(c) == 0:
         raise InputError("`clicks` is empty; give at least one point inside the arm.")
+    if np.any((c < 0) | (c >= [W, H, T])):
+        raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {c.tolist()}.")
     ids = (c[:, 2] * H + c[:, 1]) * W + c[:, 0]  # the clicked voxels, traced up
     lab = np.arange(T * H * W, dtype=np.int32)
     flat = moving.ravel()

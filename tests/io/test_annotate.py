@@ -103,8 +103,14 @@ def test_bad_edits_are_refused_and_nothing_is_written(session):
     n = session.views[0].n_levels
     with pytest.raises(InputError, match=f"level {n + 1} is out of range.*levels 1–{n}"):
         session.update(0, {"level": n + 1})
+    with pytest.raises(InputError, match="level nan is out of range"):
+        session.update(0, {"level": float("nan")})
     with pytest.raises(InputError, match="outside the 320×240 image"):
         session.update(0, {"clicks": [[400.0, 10.0, 3]]})
+    with pytest.raises(InputError, match=r"clicks must be a list of \[x, y, frame\]"):
+        session.update(0, {"clicks": [[10.0, 10.0], [1, 2, 3]]})
+    with pytest.raises(InputError, match="unknown field.*the fields are level"):
+        session.update(0, {"levle": 3})
     assert session.state(0) == state  # unchanged
     session.update(0, {"distal_polygon": [[10.0, 10.0], [30.0, 12.0]]})
     with pytest.raises(InputError, match="distal \\(tip\\) polygon has 2 points; draw at least 3"):
@@ -129,14 +135,18 @@ def test_missing_video_shows_in_the_page_and_on_the_terminal(scene, tmp_path):
         info = json.loads(urllib.request.urlopen(f"{server.url}/api/session").read())
         assert "video not found" in info["views"][1]["error"]
         with pytest.raises(urllib.error.HTTPError) as err:
-            urllib.request.urlopen(urllib.request.Request(f"{server.url}/api/save", b"{}",
-                                                          method="POST"))
+            urllib.request.urlopen(_post(f"{server.url}/api/save"))
         assert err.value.code == 400
         assert "not saved: " in json.loads(err.value.read())["error"]
         assert any("video not found" in line for line in logged)
     finally:
         server.stop()
     assert cfg.read_bytes() == before
+
+
+def _post(url, body=b"{}"):
+    return urllib.request.Request(url, body, {"Content-Type": "application/json"},
+                                  method="POST")
 
 
 def _browser():
@@ -229,9 +239,9 @@ def _annotate_in_page(page, session, scene, v, url, logged):
         k = canvas.evaluate("c => c.clientWidth") / view.size[0]
         for cx, cy in hull:
             canvas.click(position={"x": float(cx) * k, "y": float(cy) * k})
+        changes = page.evaluate("Number(document.body.dataset.changes || 0)")
         page.click("#finish")
-        page.wait_for_function(f"document.getElementById('draw-{kind}').className"
-                               ".indexOf('active') < 0")
+        page.wait_for_function(f"Number(document.body.dataset.changes || 0) > {changes}")
         drawn = np.asarray(session.state(v)[f"{kind}_polygon"])
         assert len(drawn) == len(hull) and np.abs(drawn - hull).max() < 1.5
     # the live preview of what is now chosen
@@ -284,3 +294,57 @@ def test_page_end_to_end_then_track(scene, session):
     assert main(["track", str(cfg), "--out", str(out), "--no-report"]) == 0
     run = json.loads((out / "run.json").read_text())
     assert run["valid_frames"] >= 0.8 * run["n_frames"], run["frames"]
+
+
+def test_cli_serves_on_loopback_and_saves_polygons_for_masks(scene, tmp_path):
+    """`octojax annotate CONFIG --no-browser` with silhouettes from another tool: prints the
+    page's loopback address, serves it, proposes the polygons from the masks, saves them
+    into the config (no level or clicks: there is no pyramid), and stops on Ctrl-C."""
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    from octojax.io import write_npz
+
+    cfg = _fresh_config(scene, tmp_path)
+    doc = tomlkit.parse(cfg.read_text())
+    seg = tomlkit.table()
+    seg.add("masks", [write_npz(tmp_path / f"masks_cam{v}.npz", masks=scene.masks[v]).name
+                      for v in range(2)])
+    doc.add("segmentation", seg)
+    cfg.write_text(tomlkit.dumps(doc))
+    proc = subprocess.Popen([sys.executable, "-m", "octojax.cli", "annotate", str(cfg),
+                             "--no-browser"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            found = re.search(r"(http://127\.0\.0\.1:\d+)/view/1", line)
+            if found:
+                break
+        assert found, "".join(lines)
+        url = found.group(1)
+        page = urllib.request.urlopen(f"{url}/view/1").read().decode()
+        assert "<canvas id=\"composite\">" in page
+        info = json.loads(urllib.request.urlopen(f"{url}/api/session").read())
+        assert [v["segmentation"] for v in info["views"]] == ["masks", "masks"]
+        state = json.loads(urllib.request.urlopen(f"{url}/api/view/1/state").read())
+        assert state["level"] is None and len(state["proximal_polygon"]) >= 3
+        with pytest.raises(urllib.error.HTTPError) as err:  # not JSON: as a form from a site
+            urllib.request.urlopen(urllib.request.Request(f"{url}/api/save", b"x=1",
+                                                          method="POST"))
+        assert err.value.code == 415
+        saved = json.loads(urllib.request.urlopen(_post(f"{url}/api/save")).read())
+        assert saved["ok"]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and "the config holds the saved annotations" in rest, rest
+    config = load_config(cfg)
+    assert config.masks is not None
+    for v, note in enumerate(config.annotations):
+        assert note.level == "auto" and len(note.clicks) == 0
+        base = scene.backbone2d[v, :, 0]
+        assert np.mean([_inside(note.proximal_polygon, p) > 0 for p in base]) >= 0.9

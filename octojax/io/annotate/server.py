@@ -90,6 +90,7 @@ class AnnotationServer:
 class _Handler(BaseHTTPRequestHandler):
     app: AnnotationServer
     protocol_version = "HTTP/1.1"
+    timeout = 10  # s: idle keep-alive connections close, so stopping never waits on them
 
     def log_message(self, format, *args):  # quiet: the terminal shows only what matters
         pass
@@ -114,9 +115,8 @@ class _Handler(BaseHTTPRequestHandler):
         self._json({"error": message}, status)
 
     def _body(self) -> dict:
-        n = int(self.headers.get("Content-Length") or 0)
         try:
-            data = json.loads(self.rfile.read(n) or b"{}")
+            data = json.loads(self._raw or b"{}")
         except json.JSONDecodeError as err:
             raise InputError(f"the request is not JSON ({err}).") from None
         if not isinstance(data, dict):
@@ -136,6 +136,21 @@ class _Handler(BaseHTTPRequestHandler):
         parts = [p for p in url.path.split("/") if p]
         query = {k: v[-1] for k, v in parse_qs(url.query).items()}
         try:
+            n = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            n = -1
+        # the whole body is read before anything else: left on a keep-alive connection it
+        # would be taken for the start of the next request
+        self._raw = self.rfile.read(n) if n > 0 else b""
+        try:
+            port = self.app.httpd.server_address[1]
+            if self.headers.get("Host") not in (f"127.0.0.1:{port}", f"localhost:{port}"):
+                return self._json({"error": "this server answers only to 127.0.0.1"}, 403)
+            if n < 0:
+                raise InputError("the request's Content-Length is not a number.")
+            if method == "POST" and not (self.headers.get("Content-Type") or "").startswith(
+                    "application/json"):  # a plain form from another site cannot post here
+                return self._json({"error": "POST requests must send JSON"}, 415)
             if method == "GET" and parts == ["favicon.ico"]:
                 self._send(204, b"", "image/x-icon")
             elif method == "GET" and not parts:
@@ -168,7 +183,8 @@ class _Handler(BaseHTTPRequestHandler):
             app.log(f"octojax annotate: {text}")
             app.saved.set()
             return self._json({"ok": True, "path": str(path), "message": text})
-        if len(parts) != 3 or parts[0] != "view" or not parts[1].isdigit():
+        if len(parts) != 3 or parts[0] != "view" or not parts[1].isascii() \
+                or not parts[1].isdigit():
             return self._json({"error": f"no such API call: /api/{'/'.join(parts)}"}, 404)
         v, what = int(parts[1]), parts[2]
         if what == "preview.png" and method == "GET":

@@ -15,6 +15,7 @@ Coordinates are the config's: video pixels (x, y), frames counted in the whole v
 from __future__ import annotations
 
 import os
+import shutil
 import threading
 import tomllib
 from collections import OrderedDict
@@ -33,17 +34,19 @@ class ViewState:
     """One view's annotation as it is being edited.
 
     level : pyramid level (None without SWA); clicks (K, 3) (x, y, frame); proximal (P, 2)
-    and distal (Q, 2) polygons (fewer than 3 points while being drawn).
+    and distal (Q, 2) polygons (fewer than 3 points while being drawn); auto : the config
+    said ``level = "auto"`` and the level was not changed (saving keeps "auto").
     """
 
     level: int | None
     clicks: np.ndarray
     proximal: np.ndarray
     distal: np.ndarray
+    auto: bool = False
 
     def copy(self) -> ViewState:
         return ViewState(self.level, self.clicks.copy(), self.proximal.copy(),
-                         self.distal.copy())
+                         self.distal.copy(), self.auto)
 
 
 @dataclass
@@ -52,8 +55,10 @@ class View:
 
     video (T, H, W) in [0, 1] (the config's frame range; ``start`` is its first frame in the
     file); window [a, b): the frames of the shown pyramid, counted like ``video``; small (t, h,
-    w): those frames at the pyramid's scale, (sx, sy) video pixels → its pixels; masks (T, H,
-    W) bool when the silhouettes come from another tool (then no pyramid).
+    w): those frames at the pyramid's scale, (sx, sy) video pixels → its pixels; clickable
+    [lo, b): the window's frames that no earlier window holds — clicks go there, so that
+    ``segment_video`` starts from this very window; masks (T, H, W) bool when the silhouettes
+    come from another tool (then no pyramid).
     """
 
     name: str
@@ -61,6 +66,7 @@ class View:
     video: np.ndarray | None = None
     start: int = 0
     window: tuple[int, int] = (0, 0)
+    clickable: tuple[int, int] = (0, 0)
     small: np.ndarray | None = None
     sx: float = 1.0
     sy: float = 1.0
@@ -69,6 +75,9 @@ class View:
     state: ViewState | None = None
     proposal: ViewState | None = None
     note: str = ""
+    proposal_note: str = ""
+    edited: bool = False
+    composite: bytes = b""
     _labels: OrderedDict = field(default_factory=OrderedDict)
 
     @property
@@ -95,12 +104,17 @@ class View:
         """Clicks (K, 3) in the config's coordinates → (K', 3) integer (x, y, frame) in the
         pyramid's pixels and frames, only those inside the shown window."""
         c = np.asarray(clicks, float).reshape(-1, 3)
+        keep = self.in_window(c)
         f = np.round(c[:, 2]).astype(int) - self.start - self.window[0]
-        keep = (f >= 0) & (f < self.window[1] - self.window[0])
         t, h, w = self.small.shape
         x = np.clip(np.round(c[keep, 0] * self.sx).astype(int), 0, w - 1)
         y = np.clip(np.round(c[keep, 1] * self.sy).astype(int), 0, h - 1)
         return np.stack([x, y, f[keep]], axis=1)
+
+    def in_window(self, clicks: np.ndarray) -> np.ndarray:
+        """(K,) bool: the clicks (K, 3) whose frame lies in the shown window."""
+        f = np.round(np.asarray(clicks, float).reshape(-1, 3)[:, 2]).astype(int) - self.start
+        return (f >= self.window[0]) & (f < self.window[1])
 
     def chosen(self, level: int, clicks: np.ndarray) -> list[int]:
         """Segment ids at ``level`` that hold a click of the shown window."""
@@ -111,12 +125,17 @@ class View:
         return sorted(set(lab[loc[:, 2], loc[:, 1], loc[:, 0]].tolist()))
 
 
-def _polygon(value, what: str) -> np.ndarray:
-    a = np.asarray(value if value is not None else [], float)
-    if a.size == 0:
-        return np.zeros((0, 2))
-    if a.ndim != 2 or a.shape[1] != 2 or not np.all(np.isfinite(a)):
-        raise InputError(f"{what} must be a list of [x, y] points; got {str(value)[:80]}.")
+def _points(value, ncols: int, what: str) -> np.ndarray:
+    """A JSON list of points → (K, ncols) float; InputError naming ``what`` otherwise."""
+    form = "[x, y]" if ncols == 2 else "[x, y, frame]"
+    try:
+        a = np.asarray(value if value is not None else [], float)
+    except (TypeError, ValueError):
+        a = None
+    if a is not None and a.size == 0:
+        return np.zeros((0, ncols))
+    if a is None or a.ndim != 2 or a.shape[1] != ncols or not np.all(np.isfinite(a)):
+        raise InputError(f"{what} must be a list of {form} numbers; got {str(value)[:80]}.")
     return a
 
 
@@ -209,18 +228,32 @@ class AnnotationSession:
                 first = int(np.min(np.round(saved.clicks[:, 2]))) - view.start
             if first is None or not 0 <= first < T:
                 first = T // 2
-            view.window = next(s for s in spans if s[0] <= first < s[1])
+            k = next(k for k, s in enumerate(spans) if s[0] <= first < s[1])
+            view.window = spans[k]
             a, b = view.window
+            view.clickable = (spans[k - 1][1] if k > 0 else a, b)
             view.small, view.sx, view.sy = downscale(view.video[a:b], self.params.scale)
             if progress is not None:
                 progress(f"{view.name}: SWA pyramid", 0, 1)
             view.pyramid = build_pyramid(view.small, self.params.swa)
             if view.pyramid.n_levels == 0:
-                raise InputError(f"{view.name}: frames {a}–{b} do not coarsen (too small or "
-                                 "without structure); raise [segmentation] scale.")
+                raise InputError(f"{view.name}: frames {view.start + a}–{view.start + b - 1} do"
+                                 " not coarsen (too small or without structure); raise "
+                                 "[segmentation] scale.")
             if progress is not None:
                 progress(f"{view.name}: SWA pyramid", 1, 1)
-        view.proposal, view.note = self._propose(view)
+        from octojax.proposals import composite
+
+        view.composite = _png((np.clip(composite(view.video), 0, 1) * 255 + 0.5)
+                              .astype(np.uint8))
+        try:
+            view.proposal, view.proposal_note = self._propose(view)
+        except InputError as err:  # no proposal: the user annotates from scratch
+            view.proposal = ViewState(1 if view.pyramid is not None else None, np.zeros((0, 3)),
+                                      np.zeros((0, 2)), np.zeros((0, 2)))
+            view.proposal_note = (f"no automatic proposal ({err}); click the arm's segments "
+                                  "and draw the two polygons")
+        view.note = view.proposal_note
         if saved is None:
             view.state = view.proposal.copy()
             return
@@ -231,8 +264,14 @@ class AnnotationSession:
                 level = auto_level(view.pyramid, loc) if len(loc) else view.proposal.level
             else:
                 level = min(int(saved.level), view.n_levels)
-        view.state = ViewState(level, np.asarray(saved.clicks, float).reshape(-1, 3),
-                               saved.proximal_polygon, saved.distal_polygon)
+        clicks = np.asarray(saved.clicks, float).reshape(-1, 3)
+        try:
+            self._check_clicks(view, clicks)
+        except InputError as err:
+            self.warnings.append(f"{view.name}: the saved clicks were dropped ({err}).")
+            clicks = np.zeros((0, 3))
+        view.state = ViewState(level, clicks, saved.proximal_polygon, saved.distal_polygon,
+                               auto=saved.level == "auto" and level is not None)
         view.note = "from the config's saved annotation"
 
     def _propose(self, view: View) -> tuple[ViewState, str]:
@@ -248,7 +287,7 @@ class AnnotationSession:
             return (ViewState(None, np.zeros((0, 3)), prox, dist),
                     "polygons proposed around the ends of the given silhouettes")
         moving = motion_masks(view.video)
-        clicks = propose_clicks(view.video, (a, b)) + [0.0, 0.0, view.start]
+        clicks = propose_clicks(view.video, view.clickable) + [0.0, 0.0, view.start]
         small_motion = np.stack([cv2.resize(m.astype(np.uint8), view.small.shape[:0:-1],
                                             interpolation=cv2.INTER_NEAREST)
                                  for m in moving[a:b]]).astype(bool)
@@ -257,8 +296,9 @@ class AnnotationSession:
         sil = upscale(np.isin(view.labels(level), view.chosen(level, clicks)), view.size)
         prox, dist = propose_polygons(sil)
         note = (f"proposed from motion: level {level} of {view.n_levels}, {len(clicks)} "
-                f"clicks in frames {view.start + a}–{view.start + b - 1}; polygons around the "
-                "ends of that silhouette")
+                f"clicks; polygons around the ends of that silhouette in frames "
+                f"{view.start + a}–{view.start + b - 1} (check them on the composite of the "
+                "whole video)")
         return ViewState(level, clicks, prox, dist), note
 
     # --- reading ---------------------------------------------------------------------------
@@ -278,6 +318,8 @@ class AnnotationSession:
                 d |= {"width": view.size[0], "height": view.size[1],
                       "frames": [view.start, view.start + T],
                       "window": [view.start + view.window[0], view.start + view.window[1]],
+                      "clickable": [view.start + view.clickable[0],
+                                    view.start + view.clickable[1]],
                       "segmentation": "swa" if view.pyramid is not None else "masks",
                       "n_levels": view.n_levels}
                 if view.small is not None:
@@ -293,8 +335,9 @@ class AnnotationSession:
         chosen = view.chosen(s.level, s.clicks) if view.pyramid is not None else []
         return {"level": s.level, "clicks": _round(s.clicks),
                 "proximal_polygon": _round(s.proximal), "distal_polygon": _round(s.distal),
-                "chosen": chosen, "note": view.note,
-                "clicks_elsewhere": int(len(s.clicks) - len(view.local(s.clicks)))
+                "chosen": chosen,
+                "note": f"edited; started from: {view.note}" if view.edited else view.note,
+                "clicks_elsewhere": int(np.sum(~view.in_window(s.clicks)))
                 if view.pyramid is not None else 0}
 
     def _usable(self, v: int) -> View:
@@ -305,13 +348,16 @@ class AnnotationSession:
 
     # --- editing ---------------------------------------------------------------------------
 
+    FIELDS = ("level", "clicks", "proximal_polygon", "distal_polygon")
+
     def update(self, v: int, changes: dict) -> dict:
         """Apply ``changes`` (any of level, clicks, proximal_polygon, distal_polygon) to view
         ``v`` after checking them; on a bad value nothing changes and InputError says why."""
         view = self._usable(v)
-        unknown = set(changes) - {"level", "clicks", "proximal_polygon", "distal_polygon"}
+        unknown = set(changes) - set(self.FIELDS)
         if unknown:
-            raise InputError(f"unknown field(s) {sorted(unknown)}.")
+            raise InputError(f"unknown field(s) {sorted(unknown)}; the fields are "
+                             f"{', '.join(self.FIELDS)}.")
         new = view.state.copy()
         if "level" in changes:
             if view.pyramid is None:
@@ -319,17 +365,17 @@ class AnnotationSession:
                                  " there are no pyramid levels to choose.")
             level = changes["level"]
             if (isinstance(level, bool) or not isinstance(level, int | float)
-                    or level != int(level) or not 1 <= level <= view.n_levels):
+                    or not np.isfinite(level) or level != int(level)
+                    or not 1 <= level <= view.n_levels):
                 raise InputError(f"{view.name}: level {level} is out of range; this view's "
                                  f"pyramid has levels 1–{view.n_levels}.")
-            new.level = int(level)
+            new.level, new.auto = int(level), False
         if "clicks" in changes:
-            clicks = np.asarray(changes["clicks"] or [], float).reshape(-1, 3)
-            self._check_clicks(view, clicks)
-            new.clicks = clicks
+            new.clicks = _points(changes["clicks"], 3, f"{view.name}: clicks")
+            self._check_clicks(view, new.clicks)
         for key, attr in (("proximal_polygon", "proximal"), ("distal_polygon", "distal")):
             if key in changes:
-                poly = _polygon(changes[key], f"{view.name}: {key}")
+                poly = _points(changes[key], 2, f"{view.name}: {key}")
                 W, H = view.size
                 if len(poly) and not np.any((poly[:, 0] >= 0) & (poly[:, 0] < W)
                                             & (poly[:, 1] >= 0) & (poly[:, 1] < H)):
@@ -337,8 +383,7 @@ class AnnotationSession:
                                      f"the {W}×{H} image.")
                 setattr(new, attr, poly)
         view.state = new
-        if view.note.startswith(("proposed", "from the config")):
-            view.note = "edited"
+        view.edited = True
         return self.state(v)
 
     def _check_clicks(self, view: View, clicks: np.ndarray) -> None:
@@ -354,49 +399,46 @@ class AnnotationSession:
 
     def toggle(self, v: int, x: float, y: float, frame: int) -> dict:
         """A click on the segment under (x, y) in ``frame`` at the current level: remove the
-        clicks already in that segment, or add this one when there are none."""
+        clicks already in that segment, or add this one when there are none. Only the frames
+        ``View.clickable`` take clicks (the others belong to an earlier window too)."""
         view = self._usable(v)
         if view.pyramid is None:
             raise InputError(f"{view.name}: the silhouettes come from [segmentation] masks; "
                              "there are no segments to click.")
-        point = np.array([[float(x), float(y), float(frame)]])
-        self._check_clicks(view, point)
+        lo, hi = (view.start + f for f in view.clickable)
+        if not lo <= frame < hi:
+            raise InputError(f"{view.name}: frame {frame} takes no clicks; click in frames "
+                             f"{lo}–{hi - 1} (the others are segmented from another window).")
+        W, H = view.size
+        point = np.array([[min(max(float(x), 0.0), W - 1), min(max(float(y), 0.0), H - 1),
+                           float(frame)]])
         loc = view.local(point)
-        if not len(loc):
-            raise InputError(f"{view.name}: frame {frame} is not in the shown window "
-                             f"[{view.start + view.window[0]}, {view.start + view.window[1]}).")
         lab = view.labels(view.state.level)
         target = lab[loc[0, 2], loc[0, 1], loc[0, 0]]
         clicks = view.state.clicks
-        mine = view.local(clicks)
         inside = np.zeros(len(clicks), bool)
-        if len(mine):
-            in_window = self._in_window(view, clicks)
-            hit = lab[mine[:, 2], mine[:, 1], mine[:, 0]] == target
-            inside[np.nonzero(in_window)[0][hit]] = True
-        clicks = clicks[~inside] if inside.any() else np.concatenate([clicks, np.round(point, 2)])
-        return self.update(v, {"clicks": clicks.tolist()})
-
-    @staticmethod
-    def _in_window(view: View, clicks: np.ndarray) -> np.ndarray:
-        f = np.round(clicks[:, 2]).astype(int) - view.start - view.window[0]
-        return (f >= 0) & (f < view.window[1] - view.window[0])
+        shown = view.in_window(clicks)
+        if shown.any():
+            mine = view.local(clicks)
+            inside[np.nonzero(shown)[0]] = lab[mine[:, 2], mine[:, 1], mine[:, 0]] == target
+        view.state = view.state.copy()
+        view.state.clicks = (clicks[~inside] if inside.any()
+                             else np.concatenate([clicks, np.round(point, 2)]))
+        view.edited = True
+        return self.state(v)
 
     def propose(self, v: int) -> dict:
         """Back to the automatic proposal."""
         view = self._usable(v)
         view.state = view.proposal.copy()
-        view.note = "the automatic proposal"
+        view.note, view.edited = view.proposal_note, False
         return self.state(v)
 
     # --- pictures --------------------------------------------------------------------------
 
     def composite_png(self, v: int) -> bytes:
-        """The composite of several frames (paper Fig. 8), full size, PNG."""
-        from octojax.proposals import composite
-
-        view = self._usable(v)
-        return _png((np.clip(composite(view.video), 0, 1) * 255 + 0.5).astype(np.uint8))
+        """The composite of several frames (paper Fig. 8), full size, PNG (made on loading)."""
+        return self._usable(v).composite
 
     def frame_png(self, v: int, frame: int) -> bytes:
         """A frame of the shown window at the pyramid's scale (``frame`` in the whole video),
@@ -404,7 +446,8 @@ class AnnotationSession:
         view = self._usable(v)
         f = int(frame) - view.start - view.window[0]
         if view.small is None or not 0 <= f < len(view.small):
-            raise InputError(f"{view.name}: frame {frame} is not in the shown window.")
+            raise InputError(f"{view.name}: frame {frame} is not in the shown window "
+                             f"{view.start + view.window[0]}–{view.start + view.window[1] - 1}.")
         return _png((np.clip(view.small[f], 0, 1) * 255 + 0.5).astype(np.uint8))
 
     def labels_bytes(self, v: int, level: int, frame: int) -> tuple[bytes, int, int]:
@@ -417,7 +460,8 @@ class AnnotationSession:
                              f"has levels 1–{view.n_levels}.")
         f = int(frame) - view.start - view.window[0]
         if not 0 <= f < len(view.small):
-            raise InputError(f"{view.name}: frame {frame} is not in the shown window.")
+            raise InputError(f"{view.name}: frame {frame} is not in the shown window "
+                             f"{view.start + view.window[0]}–{view.start + view.window[1] - 1}.")
         lab = view.labels(level)[f]
         return lab.astype("<i4").tobytes(), lab.shape[1], lab.shape[0]
 
@@ -429,7 +473,8 @@ class AnnotationSession:
 
     def preview(self, v: int, n: int = 3) -> np.ndarray:
         """The silhouette and the initial 2D backbone (the pipeline's own stages, with the
-        config's parameters) on ``n`` frames of the window, side by side: BGR uint8.
+        config's parameters; each frame alone, without ``temporal``'s prior) on ``n`` frames of
+        the window, side by side: BGR uint8.
 
         Only the silhouettes are taken under the state lock; the backbones (JAX, compiled on
         the first call) run under the compute lock, so edits go on meanwhile."""
@@ -506,7 +551,7 @@ class AnnotationSession:
         for view, table in zip(self.views, tables, strict=True):
             s = view.state
             if view.pyramid is not None:
-                table["level"] = int(s.level)
+                table["level"] = "auto" if s.auto else int(s.level)
                 table["clicks"] = _round(s.clicks)
             table["proximal_polygon"] = _round(s.proximal)
             table["distal_polygon"] = _round(s.distal)
@@ -515,11 +560,13 @@ class AnnotationSession:
         tmp.write_text(text)
         try:
             load_config(tmp)
+            shutil.copymode(self.path, tmp)
+            os.replace(tmp, self.path)
         except InputError as err:
+            raise InputError(f"not saved: {self.path} with these annotations would not load "
+                             f"({str(err).replace(str(tmp), str(self.path))}).") from None
+        finally:
             tmp.unlink(missing_ok=True)
-            raise InputError(f"not saved: the annotated config would not load ({err}).") \
-                from None
-        os.replace(tmp, self.path)
         return self.path
 
 

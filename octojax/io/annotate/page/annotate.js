@@ -16,7 +16,9 @@ let drawing = null;       // "proximal" | "distal" while a polygon is being draw
 let draft = [];           // its corners so far
 let dragging = null;      // {key, index} while a corner is dragged
 let previewTimer = null;
-let previewCount = 0;
+let previewCount = 0;     // previews asked for
+let previewBusy = false;  // one in flight at a time
+let previewAgain = false; // the state changed while it ran
 
 function setStatus(text, kind) {
   const s = $("status");
@@ -58,16 +60,20 @@ function colour(id) {  // a stable colour per segment id
 }
 
 async function loadSegments() {
-  const key = `${state.level}/${frame}`;
+  const key = `${state.level}/${frame}`, f = frame;
   if (!labels || labels.key !== key) {
-    const r = await call("GET", `${api}/labels?level=${state.level}&frame=${frame}`);
+    const r = await call("GET", `${api}/labels?level=${state.level}&frame=${f}`);
     const w = Number(r.headers.get("X-Width")), h = Number(r.headers.get("X-Height"));
-    labels = {key, w, h, ids: new Int32Array(await r.arrayBuffer())};
+    const ids = new Int32Array(await r.arrayBuffer());
+    if (key !== `${state.level}/${frame}`) return;  // a newer level or frame was asked for
+    labels = {key, w, h, ids};
   }
-  if (!frameImage || frameImage.key !== String(frame)) {
-    frameImage = {key: String(frame), img: await loadImage(`${api}/frame.png?frame=${frame}`)};
+  if (!frameImage || frameImage.key !== String(f)) {
+    const img = await loadImage(`${api}/frame.png?frame=${f}`);
+    if (f !== frame) return;
+    frameImage = {key: String(f), img};
   }
-  drawSegments();
+  if (labels.key === `${state.level}/${frame}`) drawSegments();
 }
 
 function drawSegments() {
@@ -168,14 +174,24 @@ function startDrawing(kind) {
   drawComposite();
 }
 
-async function finishDrawing() {
-  if (!drawing) return;
-  const key = KEYS[drawing], pts = draft;
+function stopDrawing() {
   drawing = null;
   draft = [];
   $("finish").disabled = true;
   $("draw-proximal").classList.remove("active");
   $("draw-distal").classList.remove("active");
+}
+
+async function finishDrawing() {
+  if (!drawing) return;
+  const key = KEYS[drawing], pts = draft, kind = drawing;
+  stopDrawing();
+  if (pts.length < 3) {  // keep the polygon there was
+    setStatus(`the ${kind === "proximal" ? "base" : "tip"} polygon needs 3 corners or more; ` +
+              "it is unchanged", "error");
+    drawComposite();
+    return;
+  }
   await change(() => call("POST", `${api}/state`, {[key]: pts}));
 }
 
@@ -226,9 +242,10 @@ async function change(request) {
     state = await call("GET", `${api}/state`);  // back to what the server holds
   }
   await show();
+  document.body.dataset.changes = String(Number(document.body.dataset.changes || 0) + 1);
 }
 
-async function show() {
+async function show(preview = true) {
   $("note").textContent = state.note + (state.clicks_elsewhere ?
     ` (${state.clicks_elsewhere} clicks in frames outside this window are kept)` : "");
   if (info.segmentation === "swa") {
@@ -240,7 +257,7 @@ async function show() {
     await loadSegments();
   }
   drawComposite();
-  schedulePreview();
+  if (preview) schedulePreview();
 }
 
 function schedulePreview() {
@@ -256,27 +273,40 @@ function schedulePreview() {
 }
 
 async function updatePreview() {
+  if (previewBusy) {  // one at a time: ask again when this one is done
+    previewAgain = true;
+    return;
+  }
+  previewBusy = true;
   const n = ++previewCount;
   $("preview-status").textContent = "computing the preview… (the first one compiles, " +
     "a few tens of seconds)";
   try {
-    const r = await call("GET", `${api}/preview.png?n=${n}`);
+    const r = await call("GET", `${api}/preview.png?t=${n}`);
     const blob = await r.blob();
-    if (n !== previewCount) return;  // a newer edit asked for another
     const img = $("preview");
     const old = img.src;
     img.src = URL.createObjectURL(blob);
     if (old.startsWith("blob:")) URL.revokeObjectURL(old);
     img.hidden = false;
     img.dataset.count = String(n);
-    $("preview-status").textContent = "preview up to date";
+    if (!previewAgain) $("preview-status").textContent = "preview up to date";
   } catch (err) {
-    if (n === previewCount) $("preview-status").textContent = `no preview: ${err.message}`;
+    $("preview-status").textContent = `no preview: ${err.message}`;
+  } finally {
+    previewBusy = false;
+    if (previewAgain) {
+      previewAgain = false;
+      schedulePreview();
+    }
   }
 }
 
 async function save() {
-  if (drawing) await finishDrawing();
+  if (drawing) {  // an unfinished drawing is dropped, not saved
+    stopDrawing();
+    drawComposite();
+  }
   setStatus("saving…", "busy");
   try {
     const r = await call("POST", "/api/save", {});
@@ -322,16 +352,18 @@ async function main() {
       $(id).min = 1;
       $(id).max = info.n_levels;
     }
-    $("frame").min = info.window[0];
-    $("frame").max = info.window[1] - 1;
-    const mine = state.clicks.filter(([, , f]) => f >= info.window[0] && f < info.window[1]);
-    frame = mine.length ? Math.round(mine[0][2]) : Math.floor((info.window[0] + info.window[1]) / 2);
+    $("frame").min = info.clickable[0];  // the frames that take clicks
+    $("frame").max = info.clickable[1] - 1;
+    const [lo, hi] = info.clickable;
+    const mine = state.clicks.filter(([, , f]) => f >= lo && f < hi);
+    frame = mine.length ? Math.round(mine[0][2]) :
+      Math.floor((info.clickable[0] + info.clickable[1]) / 2);
     $("frame").value = frame;
     $("level").addEventListener("change", () => setLevel(Number($("level").value)));
     $("level-number").addEventListener("change", () => setLevel(Number($("level-number").value)));
     $("frame").addEventListener("input", async () => {
       frame = Number($("frame").value);
-      await show();
+      await show(false);  // the preview does not depend on the frame shown
     });
     $("segments").addEventListener("click", onSegmentClick);
     $("clear-segments").onclick = () => change(() => call("POST", `${api}/state`, {clicks: []}));
@@ -350,11 +382,13 @@ async function main() {
   window.addEventListener("mouseup", onCompositeUp);
   c.addEventListener("contextmenu", onCompositeMenu);
   document.addEventListener("keydown", (e) => {
-    if (e.key === "Enter" && drawing) finishDrawing();
-    if (e.key === "Escape" && drawing) {
-      drawing = null;
-      draft = [];
-      $("finish").disabled = true;
+    if (!drawing) return;
+    if (e.key === "Enter") {
+      e.preventDefault();  // not also a press of the focused button
+      finishDrawing();
+    } else if (e.key === "Escape") {
+      stopDrawing();
+      setStatus("", "");
       drawComposite();
     }
   });
