@@ -150,7 +150,6 @@ def auto_level(pyramid: Pyramid, clicks) -> int:
     return int(np.argmin(scores)) + 1
 
 
-
 def propose_level(pyramid: Pyramid, moving, clicks) -> int:
     """An automatic choice of the level *(ours)*: the one whose clicked segments best cover
     where the video moves.
