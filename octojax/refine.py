@@ -128,6 +128,36 @@ class RigRefinement(eqx.Module):
     result: optx.RESULTS
 
 
+class _BackboneFit(eqx.Module):
+    """The backbone residuals of :func:`refine_rig` as ``extra_residuals(cams, points)``: a
+    Module, so that the 2D backbones are traced arguments of the jitted fit (a closure would
+    bake them into the program as constants and recompile it on every call)."""
+
+    curves: Float[Array, "V T N 2"]
+    valid: Bool[Array, "V T N"]
+    focal0: Float[Array, "V 2"]
+    principal0: Float[Array, "V 2"]
+    names: tuple = eqx.field(static=True)
+    image_sizes: tuple = eqx.field(static=True)
+    params: ReconstructionParams
+    loss: str = eqx.field(static=True)
+    loss_scale: float = eqx.field(static=True)
+    end_weight: float = eqx.field(static=True)
+    prior: tuple[float, float] | None = eqx.field(static=True)
+
+    def __call__(self, cams, _points):
+        rig = Rig(cams, self.names, self.image_sizes)
+        r = backbone_residuals(rig, self.curves, self.valid, self.params)
+        w = robust_weights(r.curve**2, self.loss, self.loss_scale)
+        we = robust_weights(jnp.sum(r.ends**2, -1, keepdims=True), self.loss, self.loss_scale)
+        out = {"curve": r.curve * w, "ends": self.end_weight * r.ends * we}
+        if self.prior is not None:
+            sf, sp = self.prior
+            out["prior"] = ((cams.focal - self.focal0) / (sf * self.focal0),
+                            (cams.principal - self.principal0) / sp)
+        return out
+
+
 def refine_rig(
     rig: Rig,
     curves: Float[Array, "V T N 2"],
@@ -183,19 +213,9 @@ def refine_rig(
         raise InputError("no frame has a 3D backbone with the initial rig: check the 2D "
                          "backbones and that the rig's cameras are in the right order.")
     cams0 = rig.cameras
-    f0 = cams0.focal
-
-    def extra(cams, _points):
-        r = backbone_residuals(Rig(cams, rig.names, rig.image_sizes), curves, valid, params)
-        curve = r.curve * robust_weights(r.curve**2, loss, loss_scale)
-        ends = r.ends * robust_weights(jnp.sum(r.ends**2, -1, keepdims=True), loss, loss_scale)
-        out = {"curve": curve, "ends": end_weight * ends}
-        if intrinsics_prior is not None and refine_intrinsics:
-            sf, sp = intrinsics_prior
-            out["prior"] = ((cams.focal - f0) / (sf * f0),
-                            (cams.principal - cams0.principal) / sp)
-        return out
-
+    extra = _BackboneFit(curves, valid, cams0.focal, cams0.principal, rig.names,
+                         rig.image_sizes, params, loss, loss_scale, end_weight,
+                         intrinsics_prior if refine_intrinsics else None)
     ba = refine_calibration(
         cams0, points_image, points_world, refine_points=False if with_points else True,
         refine_intrinsics=refine_intrinsics, loss=loss, loss_scale=loss_scale,

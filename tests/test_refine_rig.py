@@ -1,5 +1,7 @@
 """Calibration refinement through the reconstruction (octojax.refine)."""
 
+import logging
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -66,7 +68,7 @@ def test_residual_gradient_matches_finite_differences():
         assert float(jnp.linalg.norm(an - fd)) <= 1e-3 * float(jnp.linalg.norm(fd)) + 1e-6
 
 
-def test_refinement_reduces_the_residuals_and_keeps_the_known_length():
+def test_refinement_reduces_the_residuals_and_keeps_the_known_length(caplog):
     """Two views, perturbed focal lengths, rotations and translations: the refined rig fits
     the 2D backbones better (the base and tip, where two views carry the information), gives
     the known length exactly, and reconstructs the known curves better than the perturbed
@@ -97,6 +99,15 @@ def test_refinement_reduces_the_residuals_and_keeps_the_known_length():
     lengths = np.asarray(reconstruct(fit.rig, x, valid, PARAMS).length)
     assert np.isclose(np.median(lengths), length, rtol=1e-6)
     assert shape_error(fit.rig) < shape_error(bad), (shape_error(fit.rig), shape_error(bad))
+
+    # Another recording of the same size reuses the compiled fit: its curves are traced
+    # arguments, not constants of the program (which cost a recompilation per call).
+    x2 = x + np.random.default_rng(4).normal(scale=0.2, size=x.shape)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        again = refine_rig(bad, x2, valid, known_length=length, params=PARAMS, max_steps=15)
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert not [m for m in compiled if "_bundle_adjust" in m], compiled
+    assert again.after["ends_px"] < 0.5 * again.before["ends_px"]
 
 
 def test_mistakes_are_named():

@@ -224,7 +224,10 @@ def refine_calibration(
         Which distortion coefficients are free.
     loss, loss_scale : robust loss on each observation's pixel error (scale in pixels).
     extra_residuals : callable, optional
-        ``f(cameras, points_world) -> PyTree`` of additional residuals.
+        ``f(cameras, points_world) -> PyTree`` of additional residuals. The fit is jitted
+        with ``f`` static: pass an :class:`equinox.Module` holding its data as fields (they are
+        traced, and a second call with the same shapes reuses the compiled fit); a closure
+        over arrays bakes them in as constants and recompiles on every call.
     throw : bool
         Raise when the solver fails; with False inspect ``result``.
     """
