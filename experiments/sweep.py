@@ -46,18 +46,17 @@ skeletal points → 2D backbones → 3D backbones (+ evaluation).
 - ``reconstruction.`` min_angle, smoothing, min_matched, max_error, max_view_error (the
   non-static float fields of ``ReconstructionParams`` but one) through ``reconstruct``.
 
-Why it pays: ``track_backbones`` and ``reconstruct`` are ``eqx.filter_jit`` functions, which
-hold Python floats (as configs give them) *static*, so re-running them with a new value of
-such a field recompiles them (≈15–20 s each at the demo's size on a 2-core CPU); the vmap
-compiles one batched program for all values.
+Why it pays: one batched call runs every value. (A re-run with a new value of such a field
+does not recompile either: ``track_backbones`` and ``reconstruct`` pass their float fields to
+the kernel as traced scalars, :func:`octojax.params.traced_floats`.)
 
 *Cached and re-run* (one stage call per value, on the cached outputs of the earlier stages):
 
-- ``reconstruction.smoothing_2d``: ``_smooth_2d`` branches in Python on ``smoothing_2d <= 0``,
-  which a traced value cannot do; ``reconstruction.`` n_points, max_candidates, n_basis,
-  robust_iterations and the static ``backbone.`` fields (th_dist, gap_dist, prune_length,
-  history, max_points, n_starts, n_points, n_basis, trim_ends): static — they set shapes or loop
-  counts, so each value is its own compiled program; ``backbone.temporal`` picks a vmap or a
+- ``reconstruction.`` smoothing_2d (``_smooth_2d`` branches in Python on ``smoothing_2d <=
+  0``), n_points, max_candidates, n_basis, robust_iterations and the static ``backbone.``
+  fields (th_dist, gap_dist, prune_length, history, max_points, n_starts, n_points, n_basis,
+  trim_ends): static — they set shapes, loop counts or a Python branch, so each value is its
+  own compiled program; ``backbone.temporal`` picks a vmap or a
   scan over frames.
 - ``skeleton.rtol``: the Poisson solve (``jax.jit``) already traces it, so a re-run does not
   recompile; a vmap would compile a batched solve and run every value for the tightest one's
@@ -95,12 +94,6 @@ STAGES = ("silhouettes", "poisson", "points", "backbones", "reconstruction")
 #: metric columns of the CSV, in order
 METRICS = ("median_3d_mm", "p95_3d_mm", "median_3d_percent", "p95_3d_percent",
            "tip_median_percent", "median_2d_px", "p95_2d_px", "valid_frames")
-
-#: fields that are traced floats but that a kernel branches on in Python
-_PYTHON_BRANCH = {
-    "reconstruction.smoothing_2d": "`_smooth_2d` branches in Python on smoothing_2d <= 0",
-}
-
 
 @dataclass(frozen=True)
 class Knob:
@@ -143,11 +136,9 @@ def knobs() -> dict[str, Knob]:
                               ("reconstruction", ReconstructionParams, "reconstruction")):
         static = {f.name for f in dataclasses.fields(cls) if f.metadata.get("static", False)}
         for key, typ in _stage_keys(cls).items():
-            name = f"{table}.{key}"
             if key in static:
-                add(table, key, typ, stage, False, "static (shapes or loop counts)")
-            elif name in _PYTHON_BRANCH:
-                add(table, key, typ, stage, False, _PYTHON_BRANCH[name])
+                add(table, key, typ, stage, False,
+                    "static (shapes, loop counts or a Python branch)")
             else:
                 add(table, key, typ, stage, typ is float, "traced float")
     add("backbone", "temporal", bool, "backbones", False, "picks a vmap or a scan over frames")

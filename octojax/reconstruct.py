@@ -25,6 +25,7 @@ from jaxtyping import Array, Bool, Float, Int
 from octojax.errors import InputError
 from octojax.geometry import Rig, fundamental_from_projections, project, triangulate
 from octojax.geometry.curve_matching import match_curves
+from octojax.params import traced_floats
 from octojax.skeleton.curve import evaluate_spline, fit_smoothing_spline, resample_by_arc_length
 
 #: Per-frame flag bits of :class:`Backbone3D`.
@@ -64,7 +65,7 @@ class ReconstructionParams(eqx.Module):
     max_candidates: int = eqx.field(default=6, static=True)
     n_basis: int = eqx.field(default=32, static=True)
     smoothing: float = 0.3
-    smoothing_2d: float = 0.3
+    smoothing_2d: float = eqx.field(default=0.3, static=True)  # a Python branch on 0
     robust_iterations: int = eqx.field(default=2, static=True)
     min_matched: float = 0.5
     max_error: float = 5.0
@@ -169,7 +170,7 @@ def reconstruct_frame(
 ) -> Backbone3D:
     """One frame: undistorted 2D backbones of V views (V, N, 2) with validity (V, N) → a
     :class:`Backbone3D` (no leading axis). ``P``: (V, 3, 4) pinhole projections."""
-    params = ReconstructionParams() if params is None else params
+    params = traced_floats(ReconstructionParams() if params is None else params)
     return _reconstruct_frame(jnp.asarray(P), jnp.asarray(curves), jnp.asarray(valid, bool),
                               params)
 
@@ -309,7 +310,7 @@ def reconstruct(
                          " cameras; give one 2D backbone series per camera, in rig order.")
     if curves.shape[0] < 2:
         raise InputError("3D reconstruction needs at least two views; got one.")
-    return _reconstruct(rig, curves, valid, params)
+    return _reconstruct(rig, curves, valid, traced_floats(params))
 
 
 @eqx.filter_jit

@@ -41,6 +41,7 @@ from jaxtyping import Array, Bool, Float, Int
 from octojax.errors import InputError
 from octojax.geometry import Rig, project, refine_calibration, triangulate
 from octojax.geometry.refine import Loss, robust_weights
+from octojax.params import traced_floats
 from octojax.reconstruct import ReconstructionParams, _curve_distances, _reconstruct, reconstruct
 
 
@@ -214,7 +215,7 @@ def refine_rig(
                          "backbones and that the rig's cameras are in the right order.")
     cams0 = rig.cameras
     extra = _BackboneFit(curves, valid, cams0.focal, cams0.principal, rig.names,
-                         rig.image_sizes, params, loss, loss_scale, end_weight,
+                         rig.image_sizes, traced_floats(params), loss, loss_scale, end_weight,
                          intrinsics_prior if refine_intrinsics else None)
     ba = refine_calibration(
         cams0, points_image, points_world, refine_points=False if with_points else True,

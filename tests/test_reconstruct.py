@@ -1,5 +1,7 @@
 """3D reconstruction from 2D backbones: epipolar curve matching + triangulation (§3.3)."""
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,7 +34,7 @@ def _relative_errors(result, truth):
 
 
 @pytest.mark.parametrize("preset", ["reach", "curl", "swing"])
-def test_known_curves_recovered_with_noise(preset):
+def test_known_curves_recovered_with_noise(preset, caplog):
     m, rig, x = _setup(preset)
     rng = np.random.default_rng(1)
     noisy = x + rng.normal(scale=0.5, size=x.shape)
@@ -46,6 +48,14 @@ def test_known_curves_recovered_with_noise(preset):
         assert e["ordered"] and e["coverage"] > 0.97
     # the reprojection error reflects the 0.5 px noise, not a mismatch
     assert float(np.nanmedian(result.reprojection_error)) < 1.0
+    # other values of the float parameters reuse the compiled kernel (traced, not static) and
+    # take effect: at max_error 0.1 px some points of the noisy curves are marked invalid
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        strict = reconstruct(rig, noisy, np.ones(x.shape[:-1], bool),
+                             ReconstructionParams(smoothing=1.0, max_error=0.1))
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert not [c for c in compiled if "_reconstruct" in c], compiled
+    assert np.mean(np.asarray(strict.valid)) < np.mean(np.asarray(result.valid))
 
 
 def _slerp(a, b, w):

@@ -42,6 +42,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from octojax.params import traced_floats
 from octojax.skeleton.curve import (
     arc_length,
     evaluate_spline,
@@ -358,7 +359,7 @@ def trace_backbone(
         (the temporal prior, see :func:`track_backbones`).
     Returns a :class:`Backbone`.
     """
-    params = BackboneParams() if params is None else params
+    params = traced_floats(BackboneParams() if params is None else params)
     prox, dist = _polygons("trace_backbone", proximal, distal)
     return _trace(jnp.asarray(points, bool), jnp.asarray(mask, bool), prox, dist, params,
                   None if previous is None else jnp.asarray(previous, jnp.float32),
@@ -512,7 +513,7 @@ def track_backbones(
     middle, the orientation follows it when there are no polygons, and a curve moving farther
     than ``max_jump`` is flagged ``jump``.
     """
-    params = BackboneParams() if params is None else params
+    params = traced_floats(BackboneParams() if params is None else params)
     prox, dist = _polygons("track_backbones", proximal, distal)
     points = jnp.asarray(points, bool)
     masks = jnp.asarray(masks, bool)

@@ -2,6 +2,8 @@
 real worm silhouettes, flags, and vmap/jit consistency."""
 
 
+import logging
+
 import cv2
 import jax
 import numpy as np
@@ -77,7 +79,7 @@ def test_swapped_polygons_reverse_the_order(scenes):
     np.testing.assert_allclose(np.asarray(rev.curve)[::-1], np.asarray(fwd.curve), atol=0.5)
 
 
-def test_empty_and_tiny_inputs_are_flagged_not_numbers():
+def test_empty_and_tiny_inputs_are_flagged_not_numbers(caplog):
     mask = np.zeros((40, 50), bool)
     square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
     bb = trace_backbone(mask, mask, square, square + 30)
@@ -86,8 +88,12 @@ def test_empty_and_tiny_inputs_are_flagged_not_numbers():
     mask[20, 5:7] = True  # a 2-pixel speck: pruned away, so empty again
     assert describe_flags(int(trace_backbone(mask, mask).flags)) == ["empty"]
     mask[20, 10:40] = True  # a 30-pixel stroke: shorter than min_length
-    bb = trace_backbone(mask, mask, square, square + 30, BackboneParams(min_length=40.0))
+    # a new value of a float field reuses the compiled kernel (traced, not static)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        bb = trace_backbone(mask, mask, square, square + 30, BackboneParams(min_length=40.0))
     assert int(bb.flags) & FLAGS["short"] and not np.asarray(bb.valid).any()
+    compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert not [c for c in compiled if "_trace" in c], compiled
     with pytest.raises(ValueError, match="both polygons"):
         trace_backbone(mask, mask, square, None)
     with pytest.raises(ValueError, match="gap_dist"):
