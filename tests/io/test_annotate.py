@@ -340,7 +340,12 @@ def test_cli_serves_on_loopback_and_saves_polygons_for_masks(scene, tmp_path):
         assert saved["ok"]
     finally:
         proc.send_signal(signal.SIGINT)
-        rest, _ = proc.communicate(timeout=60)
+        try:
+            rest, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # not left running after a failed test
+            proc.kill()
+            proc.communicate()
+            raise
     assert proc.returncode == 0 and "the config holds the saved annotations" in rest, rest
     config = load_config(cfg)
     assert config.masks is not None
