@@ -150,14 +150,16 @@ def _smooth_resample(X, ok, params: ReconstructionParams):
     """Robust P-spline through the valid 3D points (n, 3), resampled to ``n_points``."""
     u, span, Xz, w = _arc_parameter(X, ok)
     lam = _penalty(params.smoothing, w)
-    coef = fit_smoothing_spline(Xz, w, u, params.n_basis, lam)
-    for _ in range(params.robust_iterations):
+    def reweighted(_, coef):
         r = jnp.sqrt(jnp.sum((evaluate_spline(coef, u) - Xz) ** 2, -1) + 1e-24)
         # Cauchy scale: 2.5 median residuals, at least 0.2 % of the curve's length (noise-free
         # data must not give all the weight to a few points)
         med = jnp.nanmedian(jnp.where(ok, r, jnp.nan))
         scale = jnp.maximum(2.5 * jnp.where(jnp.isfinite(med), med, 0.0), 2e-3 * span)
-        coef = fit_smoothing_spline(Xz, w / (1.0 + (r / scale) ** 2), u, params.n_basis, lam)
+        return fit_smoothing_spline(Xz, w / (1.0 + (r / scale) ** 2), u, params.n_basis, lam)
+
+    coef = fit_smoothing_spline(Xz, w, u, params.n_basis, lam)
+    coef = lax.fori_loop(0, params.robust_iterations, reweighted, coef)  # one copy compiled
     dense = evaluate_spline(coef, jnp.linspace(0.0, 1.0, 4 * params.n_points, dtype=X.dtype))
     return resample_by_arc_length(dense, params.n_points)
 

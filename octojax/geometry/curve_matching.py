@@ -248,7 +248,8 @@ def match_curves(
     # the choice is discrete: no gradient flows through it (only through the chosen crossings)
     slot, used = _monotone_path(lax.stop_gradient(u), ok, rate, first2, backtrack_tol,
                                 prior_weight, skip_cost, max_skip)
-    pick = lambda a: jnp.take_along_axis(a, slot[:, None], axis=1)[:, 0]  # noqa: E731
+    chosen = slot[:, None] == jnp.arange(u.shape[1])[None]  # one-hot (N, C): a select, no gather
+    pick = lambda a: jnp.sum(jnp.where(chosen, a, 0), axis=1).astype(a.dtype)  # noqa: E731
     u_i, ok_i, sin_i = pick(u), pick(ok) & used, pick(sine)
     reliable = ok_i & (sin_i >= jnp.sin(jnp.deg2rad(min_angle)))
     crossed = reliable & ~_outliers(lax.stop_gradient(u_i), reliable, rate, window)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from octojax.geometry._checks import check_trailing_shape
@@ -25,10 +26,10 @@ def _unit_frobenius(P):
 def camera_centre_homogeneous(P: Float[Array, "... 3 4"]) -> Float[Array, "... 4"]:
     """The null vector C of P (``P C = 0``), by cofactors: the camera centre, homogeneous."""
     P = jnp.asarray(P)
-    cols = [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]
-    signs = [1.0, -1.0, 1.0, -1.0]
-    return jnp.stack([s * jnp.linalg.det(P[..., :, c]) for s, c in zip(signs, cols, strict=True)],
-                     axis=-1)
+    cols = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+    minors = jnp.moveaxis(P[..., :, cols], -2, -3)  # (..., 4, 3, 3): one batched det
+    det = jnp.linalg.det(minors)
+    return jnp.array([1.0, -1.0, 1.0, -1.0], P.dtype).reshape((1,) * (det.ndim - 1) + (4,)) * det
 
 
 def fundamental_from_projections(
@@ -43,15 +44,15 @@ def fundamental_from_projections(
     check_trailing_shape("P1", P1, (3, 4))
     check_trailing_shape("P2", P2, (3, 4))
     P1, P2 = _unit_frobenius(jnp.asarray(P1)), _unit_frobenius(jnp.asarray(P2))
-    keep = [[1, 2], [0, 2], [0, 1]]
-    rows = []
-    for j in range(3):
-        row = []
-        for i in range(3):
-            m = jnp.concatenate([P1[..., keep[i], :], P2[..., keep[j], :]], axis=-2)
-            row.append((-1.0) ** (i + j) * jnp.linalg.det(m))
-        rows.append(jnp.stack(row, axis=-1))
-    return _unit_frobenius(jnp.stack(rows, axis=-2))
+    keep = np.array([[1, 2], [0, 2], [0, 1]])
+    # m[..., j, i] = [P1 without row i; P2 without row j] (4, 4): one batched det of nine
+    lead = jnp.broadcast_shapes(P1.shape[:-2], P2.shape[:-2])
+    a = jnp.broadcast_to(jnp.expand_dims(P1[..., keep, :], -4), (*lead, 3, 3, 2, 4))
+    b = jnp.broadcast_to(jnp.expand_dims(P2[..., keep, :], -3), (*lead, 3, 3, 2, 4))
+    sign = jnp.asarray((-1.0) ** np.add.outer(np.arange(3), np.arange(3)), P1.dtype)
+    det = jnp.linalg.det(jnp.concatenate([a, b], axis=-2))
+    F = sign.reshape((1,) * len(lead) + (3, 3)) * det
+    return _unit_frobenius(F)
 
 
 def epipolar_lines(F: Float[Array, "3 3"], points1: Float[Array, "... 2"]) -> Float[Array, "... 3"]:

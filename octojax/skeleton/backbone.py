@@ -247,14 +247,16 @@ def _walk(first, second, used, pts, index, inside, params: BackboneParams):
             return idx_far[jnp.argmin(score_far)], jnp.any(ok_far)
 
         def bridge(_):
-            pick, found = bridge_from(c, theta_past)
             # At a dead end (a stub left beside the stroke), step back and bridge from there,
-            # dropping the stub's last points from the path *(ours)*.
+            # dropping the stub's last points from the path *(ours)*. Both searches run as
+            # one (vmap): one copy in the compiled program.
             back = jnp.minimum(params.history, count - 2)
             b = pts[path[count - 1 - back]]
             hb = pts[path[jnp.maximum(count - 1 - back - params.history, 0)]]
             past_b = (b - hb).astype(jnp.float32)
-            pick_b, found_b = bridge_from(b, jnp.arctan2(past_b[1], past_b[0]))
+            picks, founds = jax.vmap(bridge_from)(
+                jnp.stack([c, b]), jnp.stack([theta_past, jnp.arctan2(past_b[1], past_b[0])]))
+            (pick, pick_b), (found, found_b) = picks, founds
             use_b = ~found & found_b & (back > 0)
             return (jnp.where(use_b, pick_b, pick), found | use_b,
                     jnp.where(use_b, back, 0).astype(jnp.int32))
@@ -290,8 +292,14 @@ def _walk_both_ways(start, pts, valid, index, inside, params: BackboneParams):
     second = idx[jnp.argmax(ok)]  # the nearest neighbour (offsets are sorted by distance)
     isolated = ~jnp.any(ok)
     second = jnp.where(isolated, start, second)
-    a_path, a_count, used, a_gap = _walk(start, second, used, pts, index, inside, params)
-    b_path, b_count, _, b_gap = _walk(second, start, used, pts, index, inside, params)
+
+    def walk(used, ends):  # a scan of two: one copy of the walk in the compiled program
+        path, count, used, gap = _walk(ends[0], ends[1], used, pts, index, inside, params)
+        return used, (path, count, gap)
+
+    _, (paths, counts, gaps) = lax.scan(walk, used, jnp.array([[start, second],
+                                                               [second, start]]))
+    (a_path, b_path), (a_count, b_count), (a_gap, b_gap) = paths, counts, gaps
     j = jnp.arange(K)
     from_b = b_path[jnp.clip(b_count - 1 - j, 0, K - 1)]
     from_a = a_path[jnp.clip(j - b_count + 2, 0, K - 1)]
@@ -323,13 +331,15 @@ def _trimmed_interval(dense, mask, window: float, chord: float = 4.0):
     # Chord directions over ±chord px of arc: robust to a hook in the last pixels.
     def at(t):
         return jnp.stack([jnp.interp(t, s, dense[:, 0]), jnp.interp(t, s, dense[:, 1])], -1)
-    tangent = at(s + chord) - at(s - chord)
+    ahead, behind = at(jnp.stack([s + chord, s - chord]))
+    tangent = ahead - behind
     norm = jnp.linalg.norm(tangent, axis=-1, keepdims=True)
     tangent = tangent / jnp.where(norm > 0, norm, 1.0)
     normal = jnp.stack([-tangent[:, 1], tangent[:, 0]], -1)
-    half_width = 0.5 * (_clearance(mask, dense, normal) + _clearance(mask, dense, -normal))
-    ahead_base = _clearance(mask, dense, -tangent)
-    ahead_tip = _clearance(mask, dense, tangent)
+    # One clearance search for the four directions (one copy in the compiled program).
+    left, right, ahead_base, ahead_tip = jax.vmap(lambda d: _clearance(mask, dense, d))(
+        jnp.stack([normal, -normal, -tangent, tangent]))
+    half_width = 0.5 * (left + right)
     near_base = s <= window
     near_tip = s >= s[-1] - window
     ok_base = near_base & (ahead_base >= half_width)

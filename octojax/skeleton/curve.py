@@ -9,6 +9,7 @@ Both functions work for curves in any dimension D (2D backbones here, 3D later).
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 
@@ -73,4 +74,12 @@ def resample_by_arc_length(
     s = arc_length(curve)
     stop = s[-1] if stop is None else stop
     targets = jnp.linspace(0.0, 1.0, n_points, dtype=curve.dtype) * (stop - start) + start
-    return jnp.stack([jnp.interp(targets, s, curve[:, d]) for d in range(curve.shape[1])], -1)
+    # Linear interpolation of all D coordinates with one search (as jnp.interp, per point).
+    n = s.shape[0]
+    i = jnp.clip(jnp.searchsorted(s, targets, side="right"), 1, n - 1)
+    ds = s[i] - s[i - 1]
+    flat = ds <= np.spacing(np.finfo(s.dtype).eps)  # a zero-length step: no NaN gradient
+    t = jnp.where(flat, 0.0, (targets - s[i - 1]) / jnp.where(flat, 1.0, ds))[:, None]
+    out = curve[i - 1] + t * (curve[i] - curve[i - 1])
+    out = jnp.where((targets < s[0])[:, None], curve[:1], out)
+    return jnp.where((targets > s[-1])[:, None], curve[-1:], out)

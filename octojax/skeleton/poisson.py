@@ -230,9 +230,8 @@ def _v_cycle(masks, rows, r, params: PoissonParams, level=0):
 
     if level == len(masks) - 1:
         e = w * r  # the first sweep from e = 0 needs no stencil
-        for _ in range(params.smoothing * 4 * max(1, -(-min(r.shape) // 8)) - 1):
-            e = sweep(e)
-        return e
+        sweeps = params.smoothing * 4 * max(1, -(-min(r.shape) // 8)) - 1
+        return jax.lax.fori_loop(0, sweeps, lambda _, e: sweep(e), e)
     e = w * r
     for _ in range(params.smoothing - 1):
         e = sweep(e)
@@ -255,29 +254,27 @@ def _pcg(matvec, b, precond, rtol, max_steps):
         return jnp.sum(a * c)
 
     scale = jnp.maximum(jnp.max(jnp.abs(b)), jnp.finfo(b.dtype).tiny)
-    x = jnp.zeros_like(b)
-    r = b
-    z = precond(r)
-    p = z
-    gamma = dot(r, z)
+    zero = jnp.zeros_like(b)
 
     def cond(state):
         _, r, _, _, step = state
         return (jnp.max(jnp.abs(r)) > rtol * scale) & (step < max_steps)
 
     def body(state):
-        x, r, p, gamma, step = state
+        # The preconditioner opens the step (p = 0 at step 0), so the program holds one
+        # V-cycle and one operator, not a second copy of each for the initial residual.
+        x, r, p, gamma_old, step = state
+        z = precond(r)
+        gamma = dot(r, z)
+        beta = jnp.where(step > 0, gamma / jnp.where(gamma_old > 0, gamma_old, 1.0), 0.0)
+        p = z + beta * p
         q = matvec(p)
         pq = dot(p, q)
         alpha = gamma / jnp.where(pq > 0, pq, 1.0)
-        x = x + alpha * p
-        r = r - alpha * q
-        z = precond(r)
-        gamma_new = dot(r, z)
-        beta = gamma_new / jnp.where(gamma > 0, gamma, 1.0)
-        return x, r, z + beta * p, gamma_new, step + 1
+        return x + alpha * p, r - alpha * q, p, gamma, step + 1
 
-    x, r, _, _, steps = jax.lax.while_loop(cond, body, (x, r, p, gamma, jnp.asarray(0)))
+    one = jnp.ones((), b.dtype)
+    x, r, _, _, steps = jax.lax.while_loop(cond, body, (zero, b, zero, one, jnp.asarray(0)))
     return x, (steps, jnp.max(jnp.abs(r)) / scale)
 
 
