@@ -209,6 +209,7 @@ def _walk(first, second, used, pts, index, inside, params: BackboneParams):
     near_t = jnp.asarray(np.arctan2(near[:, 1], near[:, 0]), jnp.float32)
     far_d = jnp.asarray(np.hypot(far[:, 0], far[:, 1]), jnp.float32)
     far_t = jnp.asarray(np.arctan2(far[:, 1], far[:, 0]), jnp.float32)
+    far_x, far_y = (jnp.asarray(far[:, k], jnp.float32) for k in (0, 1))
     along = np.linspace(0.0, 1.0, 2 + math.ceil(params.gap_dist))[1:-1]  # ≤ 1 px apart
     line = np.round(far[:, None, :] * along[None, :, None]).astype(np.int32)  # (M, S, 2)
     max_turn = jnp.deg2rad(params.max_turn)
@@ -235,27 +236,35 @@ def _walk(first, second, used, pts, index, inside, params: BackboneParams):
         score = jnp.where(ok, w_d * near_d + w_t * dev + 1e-4 * rank, jnp.inf)
         any_near = jnp.any(ok)
 
-        def bridge_from(b, theta):
+        def bridge_from(b, theta, min_reach):
             """The best unused point up to gap_dist from b, within gap_turn of theta, seen
-            from b along a straight line inside the silhouette."""
+            from b along a straight line inside the silhouette, more than ``min_reach`` px
+            ahead of b along theta."""
             idx_far, ok_far = _candidates(index, used, b, far, R)
             turn_far = jnp.abs(_wrap(far_t - theta))
             seen = jnp.all(inside[b[1] + R + line[..., 1], b[0] + R + line[..., 0]], axis=1)
-            ok_far = ok_far & (turn_far <= gap_turn) & seen
+            ahead = far_x * jnp.cos(theta) + far_y * jnp.sin(theta)
+            ok_far = ok_far & (turn_far <= gap_turn) & seen & (ahead > min_reach)
             score_far = jnp.where(ok_far, far_d / params.gap_dist + turn_far / gap_turn,
                                   jnp.inf)
             return idx_far[jnp.argmin(score_far)], jnp.any(ok_far)
 
         def bridge(_):
             # At a dead end (a stub left beside the stroke), step back and bridge from there,
-            # dropping the stub's last points from the path *(ours)*. Both searches run as
-            # one (vmap): one copy in the compiled program.
+            # dropping the stub's last points from the path *(ours)*, but only to a point
+            # farther ahead than the dead end: at the arm's true end, a point skipped beside
+            # the path or a spur is no continuation. Both searches run as one (vmap): one copy
+            # in the compiled program.
             back = jnp.minimum(params.history, count - 2)
             b = pts[path[count - 1 - back]]
             hb = pts[path[jnp.maximum(count - 1 - back - params.history, 0)]]
             past_b = (b - hb).astype(jnp.float32)
+            theta_b = jnp.arctan2(past_b[1], past_b[0])
+            dead_end = (c - b).astype(jnp.float32)
+            reach_c = dead_end[0] * jnp.cos(theta_b) + dead_end[1] * jnp.sin(theta_b)
             picks, founds = jax.vmap(bridge_from)(
-                jnp.stack([c, b]), jnp.stack([theta_past, jnp.arctan2(past_b[1], past_b[0])]))
+                jnp.stack([c, b]), jnp.stack([theta_past, theta_b]),
+                jnp.stack([jnp.float32(-jnp.inf), reach_c]))
             (pick, pick_b), (found, found_b) = picks, founds
             use_b = ~found & found_b & (back > 0)
             return (jnp.where(use_b, pick_b, pick), found | use_b,
