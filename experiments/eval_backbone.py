@@ -3,6 +3,7 @@
 Run from the repository root::
 
     python experiments/eval_backbone.py [--frames 20] [--seeds 0 1] [--clutter]
+    python experiments/eval_backbone.py --jit-vs-eager
 
 For each movement preset (reach, curl, swing) and difficulty (easy, hard), ``make_scene``
 renders 2 views × F frames at 640×480; each true silhouette gets the Poisson solve, the
@@ -14,6 +15,10 @@ length; the table gives, over all curves of a row, the median of the per-curve m
 The silhouettes are the truth, so ``easy`` and ``hard`` give the same masks (difficulty changes
 only the images, which matters once segmentation makes the masks).
 
+``--jit-vs-eager`` traces two small bent tubes (with and without polygons, float32, the users'
+default) jitted and under ``jax.disable_jit`` and prints the largest difference (about a minute:
+every eager operation compiles on first use, which is why the test suite does not run it).
+
 ``--clutter`` adds spurious skeletal points to every frame — debris blobs (with their own
 silhouette) near the arm and short branches off the ridge — and reports each row per-frame and
 with the temporal prior (``temporal=True``).
@@ -23,6 +28,8 @@ from __future__ import annotations
 
 import argparse
 
+import cv2
+import jax
 import numpy as np
 
 from octojax.metrics import curve_distances, curve_errors
@@ -30,6 +37,7 @@ from octojax.skeleton import (
     BackboneParams,
     describe_flags,
     skeletal_points_from_masks,
+    trace_backbone,
     track_backbones,
 )
 from octojax.synth.clutter import add_clutter
@@ -55,12 +63,35 @@ def evaluate(preset, difficulty, frames, seed, clutter, temporal, params):
     return rows
 
 
+def jit_vs_eager():
+    t = np.linspace(0, 1, 40)
+    line = np.stack([8 + 40 * t, 16 + 8 * np.sin(2.5 * t)], -1)
+    mask = np.zeros((36, 60), np.uint8)
+    cv2.polylines(mask, [np.round(line).astype(np.int32)], False, 1, 7)
+    mask = mask > 0
+    points = np.asarray(skeletal_points_from_masks(mask[None]))[0]
+    box = np.array([[-6, -6], [6, -6], [6, 6], [-6, 6]], np.float32)
+    params = BackboneParams(max_points=64, n_starts=2)
+    for name, polygons in (("polygons", (box + line[0], box + line[-1])), ("none", (None, None))):
+        jitted = trace_backbone(points, mask, *polygons, params)
+        with jax.disable_jit():
+            eager = trace_backbone(points, mask, *polygons, params)
+        diff = np.abs(np.asarray(eager.curve) - np.asarray(jitted.curve)).max()
+        valid = bool(np.asarray(jitted.valid).all())
+        print(f"{name:8} valid {valid}, flags jit {int(jitted.flags)} eager {int(eager.flags)}"
+              f", length {float(jitted.length):.2f} px,"
+              f" largest difference {diff:.2e} px")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--clutter", action="store_true")
+    ap.add_argument("--jit-vs-eager", action="store_true")
     args = ap.parse_args()
+    if args.jit_vs_eager:
+        return jit_vs_eager()
     params = BackboneParams()
     modes = [False, True] if args.clutter else [False]
     print(f"{'preset':7} {'difficulty':10} {'prior':5} {'curves':>6} {'median':>7} {'p95':>6}"
