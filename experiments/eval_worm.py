@@ -9,7 +9,7 @@ carry debris blobs) get the Poisson skeletal points and :func:`track_backbones` 
 polygons and with the temporal prior (one animal, oriented by the previous frame). Reported:
 the share of curve points inside their silhouette, the frames flagged ``coiled`` (the worm
 touches itself: a hole in the silhouette), for the other frames the distance from the curve's
-ends to the silhouette's geodesic ends (a double sweep of geodesic distances), and the mean
+ends to the silhouette's ends (``octojax.metrics.end_to_end_error``), and the mean
 point motion from one frame to the next (both frames not coiled).
 """
 
@@ -20,9 +20,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import skimage.graph
 import skimage.measure
 
+from octojax.metrics import end_to_end_error
 from octojax.skeleton import FLAGS, skeletal_points_from_masks, track_backbones
 
 WORM = Path(__file__).resolve().parents[2] / "shared" / "data" / "worm_wormtracer" / "masks"
@@ -39,18 +39,6 @@ def load_masks(frames: int) -> np.ndarray:
     return np.array(out)
 
 
-def geodesic_ends(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The two ends (x, y) of a silhouette: a double sweep of geodesic distances inside it."""
-    cost = np.where(mask, 1.0, np.inf)
-    a = tuple(np.argwhere(mask)[0])
-    for _ in range(2):
-        dist, _ = skimage.graph.MCP_Geometric(cost).find_costs([a])
-        dist[~mask] = -1
-        b = np.unravel_index(np.argmax(dist), mask.shape)
-        a, first = b, a
-    return np.array(first[::-1], float), np.array(a[::-1], float)
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=500)
@@ -65,11 +53,7 @@ def main():
         ix = np.clip(np.round(curves[f, :, 0]).astype(int), 0, W - 1)
         iy = np.clip(np.round(curves[f, :, 1]).astype(int), 0, H - 1)
         inside.append(masks[f][iy, ix])
-    ends = []
-    for f in np.nonzero(valid & ~coiled)[0]:
-        c, (e1, e2) = curves[f], geodesic_ends(masks[f])
-        ends.append(min(max(np.linalg.norm(c[0] - e1), np.linalg.norm(c[-1] - e2)),
-                        max(np.linalg.norm(c[0] - e2), np.linalg.norm(c[-1] - e1))))
+    ends = [end_to_end_error(curves[f], masks[f]) for f in np.nonzero(valid & ~coiled)[0]]
     ok = valid[1:] & valid[:-1] & ~coiled[1:] & ~coiled[:-1]
     change = np.linalg.norm(curves[1:] - curves[:-1], axis=-1).mean(-1)[ok]
     print(f"frames {T} ({H}×{W}), valid {valid.sum()}, coiled {coiled.sum()}:"

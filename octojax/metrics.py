@@ -6,6 +6,7 @@ Conventions: curves are (n, D) arrays ordered base → tip; truths are dense pol
 from __future__ import annotations
 
 import numpy as np
+import skimage.graph
 
 
 def _project_onto_polyline(points, polyline):
@@ -53,6 +54,28 @@ def curve_errors(curve, truth) -> dict[str, float]:
         "coverage": float((s[-1] - s[0]) / length),
         "ordered": bool(s[-1] > s[0]),
     }
+
+
+def silhouette_ends(mask) -> tuple[np.ndarray, np.ndarray]:
+    """The two ends (x, y) of an elongated silhouette (H, W) bool: a double sweep of geodesic
+    distances inside it (the farthest pixel from any pixel, then the farthest from that)."""
+    mask = np.asarray(mask, bool)
+    cost = np.where(mask, 1.0, np.inf)
+    a = tuple(np.argwhere(mask)[0])
+    for _ in range(2):
+        dist, _ = skimage.graph.MCP_Geometric(cost).find_costs([a])
+        dist[~mask] = -1
+        b = np.unravel_index(np.argmax(dist), mask.shape)
+        a, first = b, a
+    return np.array(first[::-1], float), np.array(a[::-1], float)
+
+
+def end_to_end_error(curve, mask) -> float:
+    """How far (px) a curve (n, 2) falls short of running end to end in its silhouette: the
+    larger of its two end distances to :func:`silhouette_ends`, in the better orientation."""
+    c, (e1, e2) = np.asarray(curve, float), silhouette_ends(mask)
+    return float(min(max(np.linalg.norm(c[0] - e1), np.linalg.norm(c[-1] - e2)),
+                     max(np.linalg.norm(c[0] - e2), np.linalg.norm(c[-1] - e1))))
 
 
 def _pooled(d) -> dict[str, float]:

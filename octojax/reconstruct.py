@@ -150,6 +150,7 @@ def _smooth_resample(X, ok, params: ReconstructionParams):
     """Robust P-spline through the valid 3D points (n, 3), resampled to ``n_points``."""
     u, span, Xz, w = _arc_parameter(X, ok)
     lam = _penalty(params.smoothing, w)
+
     def reweighted(_, coef):
         r = jnp.sqrt(jnp.sum((evaluate_spline(coef, u) - Xz) ** 2, -1) + 1e-24)
         # Cauchy scale: 2.5 median residuals, at least 0.2 % of the curve's length (noise-free

@@ -8,10 +8,9 @@ import cv2
 import jax
 import numpy as np
 import pytest
-import skimage.graph
 import skimage.measure
 
-from octojax.metrics import curve_distances, curve_errors
+from octojax.metrics import curve_distances, curve_errors, end_to_end_error
 from octojax.skeleton import (
     FLAGS,
     BackboneParams,
@@ -138,18 +137,6 @@ def test_vmap_over_views_and_frames_equals_loop():
             assert np.asarray(single.valid).all()
 
 
-def geodesic_ends(mask):
-    """The two ends of a silhouette: a double sweep of geodesic distances inside it."""
-    cost = np.where(mask, 1.0, np.inf)
-    a = tuple(np.argwhere(mask)[0])
-    for _ in range(2):
-        dist, _ = skimage.graph.MCP_Geometric(cost).find_costs([a])
-        dist[~mask] = -1
-        b = np.unravel_index(np.argmax(dist), mask.shape)
-        a, first = b, a
-    return np.array(first[::-1], float), np.array(a[::-1], float)
-
-
 def test_worm_backbones_inside_end_to_end_and_stable(shared_data):
     """Frames 40–99 of the WormTracer sample: the worm crawls, then coils (from frame 66)."""
     frames = range(40, 100)
@@ -173,10 +160,8 @@ def test_worm_backbones_inside_end_to_end_and_stable(shared_data):
         ix = np.clip(np.round(c[:, 0]).astype(int), 0, W - 1)
         iy = np.clip(np.round(c[:, 1]).astype(int), 0, H - 1)
         assert masks[f][iy, ix].mean() >= 0.99  # inside the silhouette
-        e1, e2 = geodesic_ends(masks[f])
-        ends = min(max(np.linalg.norm(c[0] - e1), np.linalg.norm(c[-1] - e2)),
-                   max(np.linalg.norm(c[0] - e2), np.linalg.norm(c[-1] - e1)))
-        assert ends <= 12.0  # end to end (the curve ends at the end caps' centres)
+        # end to end (the curve ends at the end caps' centres)
+        assert end_to_end_error(c, masks[f]) <= 12.0
     ok = ~coiled[1:] & ~coiled[:-1]
     change = np.linalg.norm(curves[1:] - curves[:-1], axis=-1).mean(-1)[ok]
     assert np.percentile(change, 95) <= 3.0  # no jumps, and no head/tail flips
