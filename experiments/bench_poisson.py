@@ -27,6 +27,10 @@ Rows:
    Ruge–Stüben AMG) and ``.solve(b, tol=1e-8)`` (stand-alone V-cycles); time includes
    assembly + setup + solve, timed like row 4.
 
+Timing: after one warm-up pass of every method (octojax compiles there), ``--repeats``
+rounds run every method once, in turn, so that a change of the machine's speed during the run
+(shared or throttled cores) reaches them all alike; each row is the median over the rounds.
+
 Accuracy: max over frames of max|U − U_spsolve| / max U_spsolve. octojax rows run on JAX's
 default backend (the GPU when there is one) and are labelled with it. Nothing in the table is
 hard-coded: every number is measured here.
@@ -119,21 +123,20 @@ def _compiled_programs() -> int:
         return -1
 
 
-def time_octojax(masks: np.ndarray, params: PoissonParams, batch: str, repeats: int):
-    """(first call s, whether it compiled, median warm s, last solution)."""
+def first_octojax(masks: np.ndarray, params: PoissonParams, batch: str):
+    """(first call s, whether it compiled, solution)."""
     before = _compiled_programs()
     t0 = time.perf_counter()
     sol = solve_poisson_stack(masks, params, batch=batch)
     sol.U.block_until_ready()
-    first = time.perf_counter() - t0
-    compiled = _compiled_programs() != before
-    warm = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sol = solve_poisson_stack(masks, params, batch=batch)
-        sol.U.block_until_ready()
-        warm.append(time.perf_counter() - t0)
-    return first, compiled, statistics.median(warm), sol
+    return time.perf_counter() - t0, _compiled_programs() != before, sol
+
+
+def pass_octojax(masks: np.ndarray, params: PoissonParams, batch: str) -> float:
+    """Seconds for one warm call on the whole stack (host array in, U ready)."""
+    t0 = time.perf_counter()
+    solve_poisson_stack(masks, params, batch=batch).U.block_until_ready()
+    return time.perf_counter() - t0
 
 
 def rel_error(U_stack: np.ndarray, refs: list[np.ndarray], flat: np.ndarray) -> float:
@@ -176,31 +179,34 @@ def main(argv=None) -> None:
     backend = jax.default_backend()
     dev_label = backend if backend == "cpu" else f"{backend}: {jax.devices()[0].device_kind}"
 
-    # Reference: spsolve (warm-up pass once so that imports/caches do not count).
-    run_spsolve(flat[:1])
-    sp_times, refs = [], None
-    for _ in range(repeats):
-        t, refs = run_spsolve(flat)
-        sp_times.append(t)
-    sp_ms = statistics.median(sp_times) / nf * 1e3
-
-    run_pyamg(flat[:1])
-    am_times, am_U, am_its = [], None, None
-    for _ in range(repeats):
-        t, am_U, am_its = run_pyamg(flat)
-        am_times.append(t)
-    am_ms = statistics.median(am_times) / nf * 1e3
-    am_err = max((float(np.max(np.abs(u - r)) / r.max()) for u, r in zip(am_U, refs, strict=True)
-                  if r.size), default=0.0)
-
-    rows = []
     configs = [("octojax", params, "auto")]
     if not args.no_extra:
         configs += [("octojax, batch=vmap", params, "vmap"),
                     ("octojax, rtol=1e-5", PoissonParams(rtol=1e-5), "auto")]
+    # Warm-up: one pass of each method (octojax compiles here), then `repeats` rounds in which
+    # every method runs once, in turn, so that a drift of the machine's speed during the run
+    # reaches all of them alike.
+    run_spsolve(flat[:1])
+    _, refs = run_spsolve(flat)
+    run_pyamg(flat[:1])
+    _, am_U, am_its = run_pyamg(flat)
+    firsts = {name: first_octojax(masks, prm, batch) for name, prm, batch in configs}
+    times = {name: [] for name in ["spsolve", "pyamg", *firsts]}
+    for _ in range(repeats):
+        times["spsolve"].append(run_spsolve(flat)[0])
+        times["pyamg"].append(run_pyamg(flat)[0])
+        for name, prm, batch in configs:
+            times[name].append(pass_octojax(masks, prm, batch))
+    sp_ms = statistics.median(times["spsolve"]) / nf * 1e3
+    am_ms = statistics.median(times["pyamg"]) / nf * 1e3
+    am_err = max((float(np.max(np.abs(u - r)) / r.max()) for u, r in zip(am_U, refs, strict=True)
+                  if r.size), default=0.0)
+
+    rows = []
     results = {}
     for name, prm, batch in configs:
-        first, compiled, warm, sol = time_octojax(masks, prm, batch, repeats)
+        first, compiled, sol = firsts[name]
+        warm = statistics.median(times[name])
         U = np.asarray(sol.U).reshape(flat.shape)
         steps = np.asarray(sol.steps).ravel()
         capped = int(np.sum(np.asarray(sol.result) != 0))
@@ -231,7 +237,7 @@ def main(argv=None) -> None:
           f"largest bbox {extent[0]}×{extent[1]} (one bucketed window would be "
           f"{window[0]}×{window[1]} = {window[0] * window[1]} cells); octojax banded layouts "
           f"{layout}: mean {cells:.0f} cells/frame (levels={params.levels}); "
-          f"timings: median of {repeats}")
+          f"timings: median of {repeats} interleaved rounds")
     print(TARGET)
     print()
     print("| method | dtype | ms/frame (warm) | speed-up vs spsolve | accuracy vs spsolve "
