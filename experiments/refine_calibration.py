@@ -3,13 +3,15 @@
 Run from the repository root::
 
     python experiments/refine_calibration.py [--views 2 3] [--frames 12] [--seed 0]
+                                             [--methods reconstruction curves]
 
 Per scene (``octojax.synth.make_scene``: reach, medium difficulty, 640×480, V cameras): the
 2D backbones are tracked once with the pipeline's defaults (silhouettes: the renderer's; the 2D
 stage does not depend on the cameras). Every camera is then perturbed — focal length ×(1 ±
 2 %), rotation by 1.5° about a random axis, translation by 5 mm in a random direction — and
 ``octojax.refine.refine_rig`` refines the perturbed rig from the 2D backbones alone (no
-calibration points), once with the true arm length as the known length (the tracked backbone
+calibration points), by each ``--methods`` (the 3D curves reconstructed inside the fit, or
+fitted as free points), once with the true arm length as the known length (the tracked backbone
 may be shorter than the arm: that biases the scale) and once keeping the perturbed rig's
 baseline as the scale. Printed: the 3D backbone error
 (median point distance to the true backbone, mm and % of the arm length) with the true,
@@ -129,14 +131,15 @@ def track_scene(scene):
     return res.points2d, res.valid2d
 
 
-def run(views: int, frames: int, seed: int) -> list[tuple]:
+def run(views: int, frames: int, seed: int, methods=("reconstruction",), **fit_options
+        ) -> list[tuple]:
     scene = make_scene("reach", "medium", views=views, frames=frames, seed=seed)
     truth = scene.movement.backbone
     length = float(np.median(scene.movement.length))
     curves, valid = track_scene(scene)
     true_rig = scene.rig
     bad = perturb(true_rig, seed + 17)
-    rows = []
+    rows, ratios = [], []
     e_true, al = backbone_error(np.asarray(reconstruct(true_rig, curves, valid).points), truth)
     for name, rig in (("true", true_rig), ("perturbed", bad)):
         P = np.asarray(reconstruct(rig, curves, valid).points)
@@ -144,9 +147,11 @@ def run(views: int, frames: int, seed: int) -> list[tuple]:
         raw, _ = backbone_error(P, truth, align=False)
         rows.append((views, name, e, 100 * e / length, raw, camera_errors(rig, true_rig, al),
                      ""))
-    for label, known in (("refined, known length", length), ("refined, baseline kept", None)):
+    fits = [(f"{m}: refined, {lab}", m, known) for m in methods
+            for lab, known in (("known length", length), ("baseline kept", None))]
+    for label, method, known in fits:
         t0 = time.perf_counter()
-        fit = refine_rig(bad, curves, valid, known_length=known)
+        fit = refine_rig(bad, curves, valid, known_length=known, method=method, **fit_options)
         took = time.perf_counter() - t0
         P = np.asarray(reconstruct(fit.rig, curves, valid).points)
         e, al = backbone_error(P, truth)
@@ -156,9 +161,11 @@ def run(views: int, frames: int, seed: int) -> list[tuple]:
                 f"{fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px")
         rows.append((views, label, e, 100 * e / length, raw,
                      camera_errors(fit.rig, true_rig, al), note))
-    ratio = e / e_true
-    rows.append((views, "refined / true", ratio, None, None, None,
-                 "target ≤ 1.2: " + ("met" if ratio <= 1.2 else "missed")))
+        if known is not None:
+            ratios.append((method, e / e_true))
+    for method, ratio in ratios:
+        rows.append((views, f"{method}: refined (known length) / true", ratio, None, None, None,
+                     "target ≤ 1.2: " + ("met" if ratio <= 1.2 else "missed")))
     return rows
 
 
@@ -168,14 +175,21 @@ def main():
     ap.add_argument("--views", type=int, nargs="+", default=[2, 3])
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--methods", nargs="+", default=["reconstruction", "curves"],
+                    choices=["reconstruction", "curves"], help="refine_rig's method(s)")
+    ap.add_argument("--end-weight", type=float, default=3.0, help="refine_rig's end_weight")
+    ap.add_argument("--max-steps", type=int, default=50, help="refine_rig's max_steps")
     args = ap.parse_args()
+    options = {"end_weight": args.end_weight, "max_steps": args.max_steps}
     print(f"reach, medium, 640×480, {args.frames} frames, seed {args.seed}; perturbation: focal"
-          " ±2 %, rotation 1.5°, centre 5 mm, every camera; known length: the true one\n")
+          " ±2 %, rotation 1.5°, centre 5 mm, every camera; known length: the true one; "
+          f"refine_rig options {options}\n")
     print("| views | cameras | 3D error (mm, aligned) | % length | raw (mm) | focal % | "
           "principal px | rel. rotation ° | centre mm | notes |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for V in args.views:
-        for views, name, e, pct, raw, cam, note in run(V, args.frames, args.seed):
+        for views, name, e, pct, raw, cam, note in run(V, args.frames, args.seed, args.methods,
+                                                       **options):
             if cam is None:
                 print(f"| {views} | {name} | ×{e:.2f} | | | | | | | {note} |")
                 continue

@@ -25,11 +25,20 @@ every camera translation, which leaves the images unchanged). A weak prior on th
 (``intrinsics_prior``) keeps the directions the data cannot see (with two views, focal lengths
 and principal points are not all observable from curves) at their initial values.
 
+``method="curves"`` instead makes the 3D backbones free parameters (K points per frame,
+started from the initial rig's reconstruction) and fits them with the cameras, a classical
+bundle adjustment whose "observations" are curves: each point's distance to every view's 2D
+backbone, the first and last point against every view's base and tip, and even spacing along
+the curve (the one direction the curves do not see). No matching runs in the loop, so the
+residual is smooth in the cameras.
+
 The optimiser is optimistix' Levenberg–Marquardt through
 :func:`~octojax.geometry.refine_calibration`'s ``extra_residuals``.
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import equinox as eqx
 import jax
@@ -43,6 +52,9 @@ from octojax.geometry import Rig, project, refine_calibration, triangulate
 from octojax.geometry.refine import Loss, robust_weights
 from octojax.params import traced_floats
 from octojax.reconstruct import ReconstructionParams, _curve_distances, _reconstruct, reconstruct
+from octojax.skeleton.curve import resample_by_arc_length
+
+Method = Literal["reconstruction", "curves"]
 
 
 class BackboneResiduals(eqx.Module):
@@ -85,19 +97,14 @@ def backbone_residuals(
     X = b.points  # (T, n, 3), NaN in failed frames
     frame_ok = jnp.all(jnp.isfinite(X), axis=(-2, -1))
     X = jnp.where(frame_ok[:, None, None], X, 0.0)
-    x = jnp.where(valid[..., None], curves, 0.0)
-    und = jnp.moveaxis(rig.undistort_points(jnp.moveaxis(x, 0, -2)), -2, 0)  # (V, T, N, 2)
+    und = _undistorted(rig, curves, valid)  # (V, T, N, 2)
     P = rig.P
     d = jax.vmap(lambda Xt, c, ok: _curve_distances(P, Xt, c, ok), in_axes=(0, 1, 1))(
         X, und, valid)  # (T, V, n)
     view_ok = jnp.any(valid, axis=-1)  # (V, T)
     d = jnp.where(frame_ok[:, None, None] & view_ok.T[..., None], d, 0.0)
 
-    N = valid.shape[-1]
-    first = jnp.argmax(valid, axis=-1)  # (V, T)
-    last = N - 1 - jnp.argmax(valid[..., ::-1], axis=-1)
-    ends_2d = jnp.stack([jnp.take_along_axis(und, k[..., None, None], axis=2)[:, :, 0]
-                         for k in (first, last)], axis=2)  # (V, T, 2, 2)
+    ends_2d = _ends_2d(und, valid)
     # the base and the tip triangulated from every view's own (not taken from the curve, whose
     # ends come from where epipolar lines cross the other views' curves): a smooth function of
     # the cameras that is zero exactly when the views' ends correspond
@@ -109,6 +116,30 @@ def backbone_residuals(
     ok = two[None, :, None, None] & view_ok[:, :, None, None]
     ends = jnp.where(ok, proj - ends_2d, 0.0)
     return BackboneResiduals(d, ends, frame_ok)
+
+
+def _undistorted(rig: Rig, curves, valid):
+    """The 2D backbones (V, T, N, 2) in the rig's undistorted pixels (0 where not valid)."""
+    x = jnp.where(valid[..., None], curves, 0.0)
+    return jnp.moveaxis(rig.undistort_points(jnp.moveaxis(x, 0, -2)), -2, 0)
+
+
+def _ends_2d(und, valid):
+    """The first and last valid point (V, T, 2, 2) of every view's 2D backbone (base, tip)."""
+    N = valid.shape[-1]
+    first = jnp.argmax(valid, axis=-1)  # (V, T)
+    last = N - 1 - jnp.argmax(valid[..., ::-1], axis=-1)
+    return jnp.stack([jnp.take_along_axis(und, k[..., None, None], axis=2)[:, :, 0]
+                      for k in (first, last)], axis=2)
+
+
+def _initial_curves(points, k: int):
+    """Each frame's reconstructed backbone (T, n, 3) resampled to k evenly spaced points
+    (T, k, 3); frames without a backbone (NaN) become zeros (their residuals are masked)."""
+    ok = jnp.all(jnp.isfinite(points), axis=(-2, -1))
+    X = jax.vmap(lambda c: resample_by_arc_length(c, k))(
+        jnp.where(ok[:, None, None], points, 0.0))
+    return jnp.where(ok[:, None, None], X, 0.0)
 
 
 class RigRefinement(eqx.Module):
@@ -152,11 +183,62 @@ class _BackboneFit(eqx.Module):
         w = robust_weights(r.curve**2, self.loss, self.loss_scale)
         we = robust_weights(jnp.sum(r.ends**2, -1, keepdims=True), self.loss, self.loss_scale)
         out = {"curve": r.curve * w, "ends": self.end_weight * r.ends * we}
-        if self.prior is not None:
-            sf, sp = self.prior
-            out["prior"] = ((cams.focal - self.focal0) / (sf * self.focal0),
-                            (cams.principal - self.principal0) / sp)
-        return out
+        return _with_prior(out, cams, self.focal0, self.principal0, self.prior)
+
+
+def _with_prior(out: dict, cams, focal0, principal0, prior):
+    """``out`` plus the Gaussian prior's residuals on the intrinsics (none when prior is None)."""
+    if prior is not None:
+        sf, sp = prior
+        out["prior"] = ((cams.focal - focal0) / (sf * focal0), (cams.principal - principal0) / sp)
+    return out
+
+
+class _CurveFit(eqx.Module):
+    """The residuals of ``method="curves"`` as ``extra_residuals(cams, points)``: the 3D
+    backbones are free parameters, ``points`` (T·K, 3) = K points per frame, base → tip.
+
+    Per frame with a backbone and view v: each point's projected distance to view v's 2D
+    backbone (pixels); the first and last point projected minus view v's base and tip (pixels,
+    × ``end_weight``); and, as points may slide along the curves unseen, the differences of
+    consecutive segment lengths relative to their mean (× ``spacing_weight``), which keeps them
+    evenly spaced without penalising bending. Smooth in the cameras and points: no matching.
+    """
+
+    curves: Float[Array, "V T N 2"]
+    valid: Bool[Array, "V T N"]
+    frame_ok: Bool[Array, " T"]
+    focal0: Float[Array, "V 2"]
+    principal0: Float[Array, "V 2"]
+    names: tuple = eqx.field(static=True)
+    image_sizes: tuple = eqx.field(static=True)
+    loss: str = eqx.field(static=True)
+    loss_scale: float = eqx.field(static=True)
+    end_weight: float = eqx.field(static=True)
+    spacing_weight: float = eqx.field(static=True)
+    prior: tuple[float, float] | None = eqx.field(static=True)
+
+    def __call__(self, cams, points):
+        rig = Rig(cams, self.names, self.image_sizes)
+        T = self.frame_ok.shape[0]
+        X = points.reshape(T, -1, 3)
+        und = _undistorted(rig, self.curves, self.valid)
+        P = rig.P
+        view_ok = jnp.any(self.valid, axis=-1)  # (V, T)
+        use = self.frame_ok[None] & view_ok  # (V, T)
+        d = jax.vmap(lambda Xt, c, ok: _curve_distances(P, Xt, c, ok), in_axes=(0, 1, 1))(
+            X, und, self.valid)  # (T, V, K)
+        d = jnp.where(use.T[..., None], d, 0.0)
+        proj = jax.vmap(lambda p: project(p, X[:, jnp.array([0, -1])]))(P)  # (V, T, 2, 2)
+        ends = jnp.where(use[..., None, None], proj - _ends_2d(und, self.valid), 0.0)
+        seg = jnp.sqrt(jnp.sum(jnp.diff(X, axis=1) ** 2, -1) + 1e-24)  # (T, K − 1)
+        spacing = jnp.diff(seg, axis=1) / jnp.mean(seg, axis=1, keepdims=True)
+        spacing = jnp.where(self.frame_ok[:, None], spacing, 0.0)
+        w = robust_weights(d**2, self.loss, self.loss_scale)
+        we = robust_weights(jnp.sum(ends**2, -1, keepdims=True), self.loss, self.loss_scale)
+        out = {"curve": d * w, "ends": self.end_weight * ends * we,
+               "spacing": self.spacing_weight * spacing}
+        return _with_prior(out, cams, self.focal0, self.principal0, self.prior)
 
 
 def refine_rig(
@@ -173,6 +255,9 @@ def refine_rig(
     loss: Loss = "huber",
     loss_scale: float = 2.0,
     params: ReconstructionParams | None = None,
+    method: Method = "reconstruction",
+    n_curve_points: int = 24,
+    spacing_weight: float = 1.0,
     max_steps: int = 50,
     throw: bool = False,
 ) -> RigRefinement:
@@ -196,6 +281,13 @@ def refine_rig(
         (0.56 vs 0.30 mm): curves constrain focal length and distance to the arm only jointly.
     loss, loss_scale : robust loss on every residual (scale in pixels).
     params : the reconstruction's :class:`~octojax.reconstruct.ReconstructionParams`.
+    method : ``"reconstruction"``: each frame's 3D backbone is reconstructed from the current
+        cameras inside every residual (:func:`backbone_residuals`; derivatives through
+        matching and the DLT). ``"curves"``: the 3D backbones are free parameters, started
+        from the initial rig's reconstruction (``n_curve_points`` per frame, evenly spaced),
+        and fitted with the cameras (:class:`_CurveFit`): no discrete choices in the loop.
+    n_curve_points, spacing_weight : the free curves' points per frame, and the weight that
+        keeps them evenly spaced (``method="curves"``).
     """
     params = ReconstructionParams() if params is None else params
     curves = jnp.asarray(curves)
@@ -213,14 +305,32 @@ def refine_rig(
     if not np.any(np.asarray(before.frame_ok)):
         raise InputError("no frame has a 3D backbone with the initial rig: check the 2D "
                          "backbones and that the rig's cameras are in the right order.")
+    if method not in ("reconstruction", "curves"):
+        raise InputError(f"`method` must be 'reconstruction' or 'curves'; got {method!r}.")
+    if method == "curves" and with_points:
+        raise InputError("method='curves' refines the 3D curves as free points; it does not "
+                         "take calibration points yet: use method='reconstruction'.")
+    if n_curve_points < 3:
+        raise InputError(f"`n_curve_points` must be at least 3; got {n_curve_points}.")
     cams0 = rig.cameras
-    extra = _BackboneFit(curves, valid, cams0.focal, cams0.principal, rig.names,
-                         rig.image_sizes, traced_floats(params), loss, loss_scale, end_weight,
-                         intrinsics_prior if refine_intrinsics else None)
+    prior = intrinsics_prior if refine_intrinsics else None
+    if method == "curves":
+        X0 = _initial_curves(reconstruct(rig, curves, valid, params).points, n_curve_points)
+        extra = _CurveFit(curves, valid, before.frame_ok, cams0.focal, cams0.principal,
+                          rig.names, rig.image_sizes, loss, loss_scale, end_weight,
+                          spacing_weight, prior)
+        points_world = X0.reshape(-1, 3)
+        points_image = jnp.full((len(rig), points_world.shape[0], 2), jnp.nan)
+    else:
+        extra = _BackboneFit(curves, valid, cams0.focal, cams0.principal, rig.names,
+                             rig.image_sizes, traced_floats(params), loss, loss_scale,
+                             end_weight, prior)
     ba = refine_calibration(
-        cams0, points_image, points_world, refine_points=False if with_points else True,
+        cams0, points_image, points_world,
+        refine_points=method == "curves" or not with_points,
         refine_intrinsics=refine_intrinsics, loss=loss, loss_scale=loss_scale,
-        extra_residuals=extra, max_steps=max_steps, throw=throw)
+        extra_residuals=extra, max_steps=max_steps, throw=throw,
+        jacobian_scaling=method == "curves")
     refined = Rig(ba.cameras, rig.names, rig.image_sizes)
     scale = 1.0
     if known_length is not None:

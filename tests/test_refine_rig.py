@@ -38,6 +38,18 @@ def _moved(rig, d):
     return Rig(cams, rig.names, rig.image_sizes)
 
 
+def _shape_error(rig, m, x, valid):
+    """Median error (mm) of all distances between the reconstructed recording's points, against
+    the true movement m's: blind to the world frame, which camera 0's held (perturbed) pose and
+    the rescaling move."""
+    truth = np.stack([np.asarray(resample_by_arc_length(jnp.asarray(b), PARAMS.n_points))
+                      for b in m.backbone]).reshape(-1, 3)
+    P = np.asarray(reconstruct(rig, x, valid, PARAMS).points).reshape(-1, 3)
+    d = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    g = np.linalg.norm(truth[:, None] - truth[None], axis=-1)
+    return float(np.median(np.abs(d - g)))
+
+
 def test_residual_gradient_matches_finite_differences():
     """The whole residual (reconstruction by matching + DLT + smoothing, reprojected onto the
     2D backbones) has the directional derivative that central differences give. The step is
@@ -82,16 +94,8 @@ def test_refinement_reduces_the_residuals_and_keeps_the_known_length(caplog):
     bad = _moved(rig, d)
     length = float(np.median(m.length))
 
-    truth = np.stack([np.asarray(resample_by_arc_length(jnp.asarray(b), PARAMS.n_points)
-                                 ) for b in m.backbone]).reshape(-1, 3)
-
     def shape_error(r):
-        """Median error of all distances between the recording's points (mm): blind to the
-        world frame, which camera 0's held (perturbed) pose and the rescaling move."""
-        P = np.asarray(reconstruct(r, x, valid, PARAMS).points).reshape(-1, 3)
-        d = np.linalg.norm(P[:, None] - P[None], axis=-1)
-        g = np.linalg.norm(truth[:, None] - truth[None], axis=-1)
-        return float(np.median(np.abs(d - g)))
+        return _shape_error(r, m, x, valid)
 
     fit = refine_rig(bad, x, valid, known_length=length, params=PARAMS, max_steps=15)
     assert fit.after["ends_px"] < 0.5 * fit.before["ends_px"], (fit.before, fit.after)
@@ -110,6 +114,24 @@ def test_refinement_reduces_the_residuals_and_keeps_the_known_length(caplog):
     assert again.after["ends_px"] < 0.5 * again.before["ends_px"]
 
 
+def test_free_curves_recover_three_cameras():
+    """method="curves" (the 3D curves as free points, fitted with the cameras): three views of
+    exact curves, every camera perturbed by 2 % focal length, 1.5° and 5 mm. The refined rig
+    reconstructs the recording's shape within 20 % of the true rig's error (the floor set by
+    the reconstruction's smoothing), and the base and tip reproject onto every view."""
+    m, rig, x, valid = _scene(views=3, frames=6)
+    c = rig.cameras
+    rng = np.random.default_rng(3)
+    d = {"focal": jnp.asarray(c.focal * 0.02 * rng.choice([-1, 1], (3, 1))),
+         "rotation": jnp.asarray(np.deg2rad(1.5) * rng.normal(size=(3, 3)) / np.sqrt(3)),
+         "translation": jnp.asarray(5.0 * rng.normal(size=(3, 3)) / np.sqrt(3))}
+    bad = _moved(rig, d)
+    fit = refine_rig(bad, x, valid, params=PARAMS, method="curves", max_steps=30)
+    assert fit.after["ends_px"] < 0.1, fit.after
+    errors = [_shape_error(r, m, x, valid) for r in (fit.rig, rig, bad)]
+    assert errors[0] <= 1.2 * errors[1] < errors[2], errors
+
+
 def test_mistakes_are_named():
     _, rig, x, valid = _scene(views=2, frames=4)
     with pytest.raises(InputError, match="curves"):
@@ -119,3 +141,7 @@ def test_mistakes_are_named():
     with pytest.raises(InputError, match="not both"):
         refine_rig(rig, x, valid, known_length=100.0, points_world=np.zeros((6, 3)),
                    points_image=np.zeros((2, 6, 2)))
+    with pytest.raises(InputError, match="method"):
+        refine_rig(rig, x, valid, method="free")
+    with pytest.raises(InputError, match="n_curve_points"):
+        refine_rig(rig, x, valid, method="curves", n_curve_points=2)

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Bool, Float, Int
 
 from octojax.errors import InputError
@@ -197,6 +198,7 @@ def refine_calibration(
     rtol: float = 1e-9,
     atol: float = 1e-9,
     throw: bool = True,
+    jacobian_scaling: bool = False,
 ) -> BundleAdjustment:
     """Bundle adjustment: refine V cameras (and the 3D points) to fit 2D observations.
 
@@ -230,6 +232,10 @@ def refine_calibration(
         over arrays bakes them in as constants and recompiles on every call.
     throw : bool
         Raise when the solver fails; with False inspect ``result``.
+    jacobian_scaling : bool
+        Rescale every parameter by its column norm of the initial Jacobian (Marquardt's
+        scaling, fixed at the start; one more Jacobian in the compiled fit). Much faster
+        convergence when free points and cameras meet (``refine_rig(method="curves")``).
     """
     V = np.shape(cameras.focal)[0] if np.ndim(cameras.focal) == 2 else 0
     if (points_image is None) != (points_world is None):
@@ -264,13 +270,13 @@ def refine_calibration(
     return _bundle_adjust(
         cameras, jnp.where(vis[..., None], x, 0.0), jnp.asarray(points_world), vis,
         refine_points, refine_intrinsics, distortion, loss, loss_scale, extra_residuals,
-        max_steps, rtol, atol, throw,
+        max_steps, rtol, atol, throw, jacobian_scaling,
     )
 
 
 @eqx.filter_jit
 def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distortion, loss,
-                   loss_scale, extra_residuals, max_steps, rtol, atol, throw):
+                   loss_scale, extra_residuals, max_steps, rtol, atol, throw, jacobian_scaling):
     mask = _distortion_mask(distortion)
     scene = jnp.mean(jnp.linalg.norm(cams0.translation, axis=-1))
     if X0.shape[0]:
@@ -314,11 +320,26 @@ def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distorti
             return r
         return r, extra_residuals(cams, X)
 
-    sol = optx.least_squares(
-        residuals, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0,
-        max_steps=max_steps, throw=throw,
-    )
-    cams, X = build(sol.value)
+    if jacobian_scaling:
+        # Marquardt's scaling, fixed at the start: every parameter in the unit that gives its
+        # column of the initial Jacobian unit norm. LM damps all directions alike, so without
+        # it a long, badly scaled valley (free points against cameras, focal length against
+        # distance) takes many steps. Numerically zero columns (held by the gauge) keep theirs.
+        flat0, unravel = ravel_pytree(y0)
+        col = jnp.linalg.norm(jax.jacfwd(lambda z: ravel_pytree(residuals(unravel(z), None))[0])(
+            flat0), axis=0)
+        D = jnp.where(col > 1e-9 * jnp.max(col), 1.0 / jnp.where(col > 0, col, 1.0), 1.0)
+        sol = optx.least_squares(
+            lambda z, args: residuals(unravel(D * z), args),
+            optx.LevenbergMarquardt(rtol=rtol, atol=atol), jnp.zeros_like(flat0),
+            max_steps=max_steps, throw=throw)
+        value = unravel(D * sol.value)
+    else:
+        sol = optx.least_squares(
+            residuals, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0,
+            max_steps=max_steps, throw=throw)
+        value = sol.value
+    cams, X = build(value)
     r = reprojection(cams, X)
     n_vis = jnp.maximum(jnp.sum(vis, axis=1), 1)  # (an empty sum is 0: rms 0 without points)
     rms = jnp.sqrt(jnp.sum(r * r, axis=(1, 2)) / n_vis)
