@@ -259,7 +259,8 @@ def cmd_refine(args) -> int:
     result = track(recording, list(config.annotations), masks, params, progress)
     progress("refining the cameras", 0, 1)
     fit = refine_rig(recording.rig, result.points2d, result.valid2d, known_length=args.length,
-                     params=params.reconstruction, max_steps=args.max_steps)
+                     params=params.reconstruction, max_steps=args.max_steps,
+                     method=args.method)
     progress("refining the cameras", 1, 1)
     args.out.mkdir(parents=True, exist_ok=True)
     path = write_calibration(fit.rig, args.out / "calibration_refined.toml")
@@ -270,7 +271,8 @@ def cmd_refine(args) -> int:
                "principal_px": np.asarray(after.principal[v] - before.principal[v]).tolist(),
                "centre_mm": float(np.linalg.norm(np.asarray(after.center[v] - before.center[v])))}
         for v, name in enumerate(recording.rig.names)}
-    report = {"config": str(args.config), "known_length": args.length, "scale": fit.scale,
+    report = {"config": str(args.config), "method": args.method, "known_length": args.length,
+              "scale": fit.scale,
               "residuals_before_px": fit.before, "residuals_after_px": fit.after,
               "steps": int(fit.num_steps), "solver": str(fit.result), "cameras": changes}
     (args.out / "refine.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -499,6 +501,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "world units (mm): fixes the scale; default: the calibration's baseline")
     rf.add_argument("--max-steps", type=int, default=50,
                     help="Levenberg–Marquardt steps (default 50)")
+    rf.add_argument("--method", choices=("reconstruction", "curves"), default="reconstruction",
+                    help="reconstruction: the 3D backbones are reconstructed from the current "
+                    "cameras inside the fit (default); curves: they are free points fitted with "
+                    "the cameras (better with three or more views)")
     rf.set_defaults(func=cmd_refine)
 
     sg = sub.add_parser("segment", help="SWA silhouettes of a config's videos, and pictures "
