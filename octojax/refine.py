@@ -180,17 +180,20 @@ class _BackboneFit(eqx.Module):
     def __call__(self, cams, _points):
         rig = Rig(cams, self.names, self.image_sizes)
         r = backbone_residuals(rig, self.curves, self.valid, self.params)
-        w = robust_weights(r.curve**2, self.loss, self.loss_scale)
-        we = robust_weights(jnp.sum(r.ends**2, -1, keepdims=True), self.loss, self.loss_scale)
-        out = {"curve": r.curve * w, "ends": self.end_weight * r.ends * we}
-        return _with_prior(out, cams, self.focal0, self.principal0, self.prior)
+        return _weighted(self, cams, r.curve, r.ends)
 
 
-def _with_prior(out: dict, cams, focal0, principal0, prior):
-    """``out`` plus the Gaussian prior's residuals on the intrinsics (none when prior is None)."""
-    if prior is not None:
-        sf, sp = prior
-        out["prior"] = ((cams.focal - focal0) / (sf * focal0), (cams.principal - principal0) / sp)
+def _weighted(fit, cams, curve, ends, **more) -> dict:
+    """The residuals of a fit (:class:`_BackboneFit`, :class:`_CurveFit`): curve and end
+    residuals under the robust loss (ends × ``end_weight``), any ``more`` terms, and the
+    Gaussian prior on the intrinsics (none when ``fit.prior`` is None)."""
+    w = robust_weights(curve**2, fit.loss, fit.loss_scale)
+    we = robust_weights(jnp.sum(ends**2, -1, keepdims=True), fit.loss, fit.loss_scale)
+    out = {"curve": curve * w, "ends": fit.end_weight * ends * we, **more}
+    if fit.prior is not None:
+        sf, sp = fit.prior
+        out["prior"] = ((cams.focal - fit.focal0) / (sf * fit.focal0),
+                        (cams.principal - fit.principal0) / sp)
     return out
 
 
@@ -234,11 +237,7 @@ class _CurveFit(eqx.Module):
         seg = jnp.sqrt(jnp.sum(jnp.diff(X, axis=1) ** 2, -1) + 1e-24)  # (T, K − 1)
         spacing = jnp.diff(seg, axis=1) / jnp.mean(seg, axis=1, keepdims=True)
         spacing = jnp.where(self.frame_ok[:, None], spacing, 0.0)
-        w = robust_weights(d**2, self.loss, self.loss_scale)
-        we = robust_weights(jnp.sum(ends**2, -1, keepdims=True), self.loss, self.loss_scale)
-        out = {"curve": d * w, "ends": self.end_weight * ends * we,
-               "spacing": self.spacing_weight * spacing}
-        return _with_prior(out, cams, self.focal0, self.principal0, self.prior)
+        return _weighted(self, cams, d, ends, spacing=self.spacing_weight * spacing)
 
 
 def refine_rig(

@@ -38,6 +38,17 @@ def _moved(rig, d):
     return Rig(cams, rig.names, rig.image_sizes)
 
 
+def _perturbed(rig, focal, degrees, mm, seed=3):
+    """The rig with every focal length scaled by 1 ± ``focal``, and rotation vectors and
+    translations moved by random vectors of norm about ``degrees`` and ``mm``."""
+    V, c = len(rig), rig.cameras
+    rng = np.random.default_rng(seed)
+    return _moved(rig, {
+        "focal": jnp.asarray(c.focal * focal * rng.choice([-1, 1], (V, 1))),
+        "rotation": jnp.asarray(np.deg2rad(degrees) * rng.normal(size=(V, 3)) / np.sqrt(3)),
+        "translation": jnp.asarray(mm * rng.normal(size=(V, 3)) / np.sqrt(3))})
+
+
 def _shape_error(rig, m, x, valid):
     """Median error (mm) of all distances between the reconstructed recording's points, against
     the true movement m's: blind to the world frame, which camera 0's held (perturbed) pose and
@@ -86,12 +97,7 @@ def test_refinement_reduces_the_residuals_and_keeps_the_known_length(caplog):
     the known length exactly, and reconstructs the known curves better than the perturbed
     one. (Accuracy against the truth at full size: experiments/refine_calibration.py.)"""
     m, rig, x, valid = _scene(views=2, frames=4)
-    c = rig.cameras
-    rng = np.random.default_rng(3)
-    d = {"focal": jnp.asarray(c.focal * 0.01 * rng.choice([-1, 1], (2, 1))),
-         "rotation": jnp.asarray(np.deg2rad(0.5) * rng.normal(size=(2, 3)) / np.sqrt(3)),
-         "translation": jnp.asarray(2.0 * rng.normal(size=(2, 3)) / np.sqrt(3))}
-    bad = _moved(rig, d)
+    bad = _perturbed(rig, focal=0.01, degrees=0.5, mm=2.0)
     length = float(np.median(m.length))
 
     def shape_error(r):
@@ -120,12 +126,7 @@ def test_free_curves_recover_three_cameras():
     reconstructs the recording's shape within 20 % of the true rig's error (the floor set by
     the reconstruction's smoothing), and the base and tip reproject onto every view."""
     m, rig, x, valid = _scene(views=3, frames=6)
-    c = rig.cameras
-    rng = np.random.default_rng(3)
-    d = {"focal": jnp.asarray(c.focal * 0.02 * rng.choice([-1, 1], (3, 1))),
-         "rotation": jnp.asarray(np.deg2rad(1.5) * rng.normal(size=(3, 3)) / np.sqrt(3)),
-         "translation": jnp.asarray(5.0 * rng.normal(size=(3, 3)) / np.sqrt(3))}
-    bad = _moved(rig, d)
+    bad = _perturbed(rig, focal=0.02, degrees=1.5, mm=5.0)
     fit = refine_rig(bad, x, valid, params=PARAMS, method="curves", max_steps=30)
     assert fit.after["ends_px"] < 0.1, fit.after
     errors = [_shape_error(r, m, x, valid) for r in (fit.rig, rig, bad)]
