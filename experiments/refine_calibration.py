@@ -131,8 +131,8 @@ def track_scene(scene):
     return res.points2d, res.valid2d
 
 
-def run(views: int, frames: int, seed: int, methods=("reconstruction",), **fit_options
-        ) -> list[tuple]:
+def run(views: int, frames: int, seed: int, methods=("reconstruction",),
+        scales=("known", "baseline"), **fit_options) -> list[tuple]:
     scene = make_scene("reach", "medium", views=views, frames=frames, seed=seed)
     truth = scene.movement.backbone
     length = float(np.median(scene.movement.length))
@@ -148,7 +148,8 @@ def run(views: int, frames: int, seed: int, methods=("reconstruction",), **fit_o
         rows.append((views, name, e, 100 * e / length, raw, camera_errors(rig, true_rig, al),
                      ""))
     fits = [(f"{m}: refined, {lab}", m, known) for m in methods
-            for lab, known in (("known length", length), ("baseline kept", None))]
+            for key, lab, known in (("known", "known length", length),
+                                    ("baseline", "baseline kept", None)) if key in scales]
     for label, method, known in fits:
         t0 = time.perf_counter()
         fit = refine_rig(bad, curves, valid, known_length=known, method=method, **fit_options)
@@ -178,6 +179,9 @@ def main():
     ap.add_argument("--methods", nargs="+", default=["reconstruction", "curves"],
                     choices=["reconstruction", "curves"], help="refine_rig's method(s)")
     ap.add_argument("--end-weight", type=float, default=3.0, help="refine_rig's end_weight")
+    ap.add_argument("--scales", nargs="+", default=["known", "baseline"],
+                    choices=["known", "baseline"],
+                    help="fit with the known arm length, and/or keeping the baseline")
     ap.add_argument("--max-steps", type=int, default=50, help="refine_rig's max_steps")
     args = ap.parse_args()
     options = {"end_weight": args.end_weight, "max_steps": args.max_steps}
@@ -189,7 +193,7 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|---|")
     for V in args.views:
         for views, name, e, pct, raw, cam, note in run(V, args.frames, args.seed, args.methods,
-                                                       **options):
+                                                       args.scales, **options):
             if cam is None:
                 print(f"| {views} | {name} | ×{e:.2f} | | | | | | | {note} |")
                 continue

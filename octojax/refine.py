@@ -148,7 +148,9 @@ class RigRefinement(eqx.Module):
     rig : the refined cameras; scale : the factor applied for ``known_length`` (1 without);
     before, after : :meth:`BackboneResiduals.rms` figures of the initial and refined rigs
     (pixels); calibration_rms : (V,) RMS reprojection error of the calibration points (pixels;
-    zeros without points); num_steps, result : the optimiser's.
+    zeros without points); num_steps, result : the optimiser's; curves3d : with
+    ``method="curves"``, the fitted 3D backbones (T, K, 3), base → tip, in the refined rig's
+    world units (zeros in frames without one); else None.
     """
 
     rig: Rig
@@ -158,6 +160,7 @@ class RigRefinement(eqx.Module):
     calibration_rms: Float[Array, " V"]
     num_steps: Int[Array, ""]
     result: optx.RESULTS
+    curves3d: Float[Array, "T K 3"] | None = None
 
 
 class _BackboneFit(eqx.Module):
@@ -341,5 +344,8 @@ def refine_rig(
                                ba.cameras.translation * scale)
             refined = Rig(cams, rig.names, rig.image_sizes)
     after = backbone_residuals(refined, curves, valid, params)
+    curves3d = None
+    if method == "curves":  # scaling the translations scales the world about its origin
+        curves3d = ba.points_world.reshape(curves.shape[1], n_curve_points, 3) * scale
     return RigRefinement(refined, scale, before.rms(), after.rms(), ba.rms, ba.num_steps,
-                         ba.result)
+                         ba.result, curves3d=curves3d)

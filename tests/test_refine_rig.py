@@ -11,6 +11,7 @@ from jax.flatten_util import ravel_pytree
 
 from octojax.errors import InputError
 from octojax.geometry import Rig
+from octojax.metrics import curve_distances
 from octojax.reconstruct import ReconstructionParams, reconstruct
 from octojax.refine import backbone_residuals, refine_rig
 from octojax.skeleton.curve import resample_by_arc_length
@@ -106,6 +107,7 @@ def test_refinement_reduces_the_residuals_and_keeps_the_known_length(caplog):
     fit = refine_rig(bad, x, valid, known_length=length, params=PARAMS, max_steps=15)
     assert fit.after["ends_px"] < 0.5 * fit.before["ends_px"], (fit.before, fit.after)
     assert 0.8 < fit.scale < 1.25
+    assert fit.curves3d is None  # the curves are reconstructed, not fitted
     lengths = np.asarray(reconstruct(fit.rig, x, valid, PARAMS).length)
     assert np.isclose(np.median(lengths), length, rtol=1e-6)
     assert shape_error(fit.rig) < shape_error(bad), (shape_error(fit.rig), shape_error(bad))
@@ -131,6 +133,13 @@ def test_free_curves_recover_three_cameras():
     assert fit.after["ends_px"] < 0.1, fit.after
     errors = [_shape_error(r, m, x, valid) for r in (fit.rig, rig, bad)]
     assert errors[0] <= 1.2 * errors[1] < errors[2], errors
+    # the fitted 3D curves come back, and project onto every view's 2D backbone
+    assert fit.curves3d.shape == (x.shape[1], 24, 3)
+    proj = np.asarray(fit.rig.project(fit.curves3d))  # (T, K, V, 2)
+    for v in range(3):
+        for t in range(x.shape[1]):
+            gap = curve_distances(proj[t, :, v], x[v, t])
+            assert np.median(gap) < 0.5, (v, t, gap)
 
 
 def test_mistakes_are_named():
