@@ -24,6 +24,10 @@ Where the tasks run:
   recording. Workers need octojax installed and OUT on a file system they share with this
   machine. Dask is optional: ``pip install "octojax[cluster]"``.
 
+Every task turns on JAX's persistent compilation cache in its process first
+(:func:`worker_compilation_cache`: ``OCTOJAX_JAX_CACHE`` or ``~/.cache/octojax/jax``), so the
+processes of one machine, or of a cluster sharing a home folder, compile each size once.
+
 Resuming: a recording whose folder holds ``done.json`` is skipped (unless ``force``); the
 marker is written only after every other file, and removed before a recording is (re)run, so a
 run interrupted at any point never leaves a folder that looks complete. Failures: whatever goes
@@ -243,7 +247,22 @@ def _run_task(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
     (one Dask or process-pool task). One task at a time per process (see the module
     docstring)."""
     with _ONE_AT_A_TIME:
+        worker_compilation_cache()
         return _track_one(item, out, report)
+
+
+def worker_compilation_cache() -> str | None:
+    """JAX's persistent compilation cache in this process, as ``octojax`` commands have it
+    (:mod:`octojax.io.jax_cache`), unless one is set already: spawned processes and Dask
+    workers start without it, and would otherwise compile every kernel afresh. Recordings of
+    one size then compile once per machine (per shared cache folder). Returns the folder."""
+    import jax
+
+    from octojax.io.jax_cache import enable_compilation_cache
+
+    if jax.config.jax_compilation_cache_dir is None:
+        enable_compilation_cache()
+    return jax.config.jax_compilation_cache_dir
 
 
 def _track_one(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:

@@ -182,6 +182,19 @@ def test_local_processes_run_one_task_each(dataset, tmp_path):
     assert (tmp_path / "out" / "b" / "error.txt").is_file()
 
 
+def test_spawned_workers_use_the_compilation_cache(tmp_path, monkeypatch):
+    """A spawned process (as `--workers N` and Dask start them) takes the persistent
+    compilation cache from OCTOJAX_JAX_CACHE, as the CLI does."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from octojax.batch import worker_compilation_cache
+
+    monkeypatch.setenv("OCTOJAX_JAX_CACHE", str(tmp_path / "cache"))
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        assert pool.submit(worker_compilation_cache).result() == str(tmp_path / "cache")
+
+
 def _manifest(text):
     def make(tmp_path):
         (tmp_path / "m.csv").write_text(text)
