@@ -204,7 +204,7 @@ def write_calibration(
         fmt = _infer_format(path)
         if fmt == "toml":
             fmt = "octojax"
-    data = _rig_arrays(rig)
+    data = rig_arrays(rig)
     if fmt == "octojax":
         _write_text(path, tomlkit.dumps(_octojax_document(data)))
     elif fmt == "anipose":
@@ -344,7 +344,7 @@ def _build_rig(records: list[dict], path: Path) -> Rig:
         raise CalibrationFileError(f"{path}: {e}") from None
 
 
-def _rig_arrays(rig: Rig) -> dict:
+def rig_arrays(rig: Rig) -> dict:
     """float64 numpy copies of a rig's parameters: K (V,3,3), dist, rvec, tvec, names, sizes."""
     c = rig.cameras
     f, p, s = (np.asarray(x, np.float64) for x in (c.focal, c.principal, c.skew))

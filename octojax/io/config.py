@@ -96,6 +96,12 @@ SKELETON_KEYS = {"threshold": float, "rtol": float, "levels": int, "max_steps": 
 TOP_KEYS = {"recording", "annotation", "segmentation", "skeleton", "backbone", "reconstruction"}
 
 
+def point_rows(a, nd: int = 2) -> list[list[float]]:
+    """Points (n, k) as TOML-ready rows of floats rounded to ``nd`` decimals (clicks,
+    polygons: a hundredth of a pixel is below any annotation's precision)."""
+    return [[round(float(v), nd) for v in row] for row in np.asarray(a, float)]
+
+
 def _stage_keys(cls) -> dict[str, type]:
     """Field name → Python type of a stage's parameter class (equinox module)."""
     out = {}

@@ -87,14 +87,14 @@ def _rig_of(arrays: dict, rig):
 def _camera_arrays(rig, V: int) -> dict | None:
     import cv2
 
-    from octojax.io.calibration import _rig_arrays
+    from octojax.io.calibration import rig_arrays
 
     if rig is None:
         return None
     if len(rig) != V:
         raise InputError(f"the rig has {len(rig)} cameras but the result {V} views; give the "
                          "calibration the result was tracked with.")
-    data = _rig_arrays(rig)
+    data = rig_arrays(rig)
     data["R"] = np.stack([cv2.Rodrigues(r)[0] for r in data["rvec"]])
     return data
 

@@ -28,14 +28,11 @@ import tomlkit
 from octojax.errors import InputError
 from octojax.io.arrays import write_npz
 from octojax.io.calibration import write_calibration
+from octojax.io.config import point_rows
 from octojax.io.points import write_points_csv
 from octojax.io.video import write_image_folder, write_video
 
 log = logging.getLogger(__name__)
-
-
-def _round_list(a, nd=2):
-    return [[round(float(v), nd) for v in row] for row in np.asarray(a)]
 
 
 def scene_config(scene, videos: list[str], calibration: str = "calibration.toml"):
@@ -57,8 +54,8 @@ def scene_config(scene, videos: list[str], calibration: str = "calibration.toml"
         t.add("level", "auto")
         t.add("clicks", [[note.click[0], note.click[1], note.click[2]]])
         t["clicks"].comment("(x, y, frame) inside the arm")
-        t.add("proximal_polygon", _round_list(note.proximal_polygon))
-        t.add("distal_polygon", _round_list(note.distal_polygon))
+        t.add("proximal_polygon", point_rows(note.proximal_polygon))
+        t.add("distal_polygon", point_rows(note.distal_polygon))
         annotations.append(t)
     doc.add("annotation", annotations)
     recon = tomlkit.table()

@@ -27,6 +27,7 @@ import numpy as np
 import tomlkit
 
 from octojax.errors import InputError
+from octojax.io.config import point_rows
 
 
 @dataclass
@@ -137,10 +138,6 @@ def _points(value, ncols: int, what: str) -> np.ndarray:
     if a is None or a.ndim != 2 or a.shape[1] != ncols or not np.all(np.isfinite(a)):
         raise InputError(f"{what} must be a list of {form} numbers; got {str(value)[:80]}.")
     return a
-
-
-def _round(a: np.ndarray) -> list:
-    return [[round(float(x), 2) for x in row] for row in np.asarray(a, float)]
 
 
 class AnnotationSession:
@@ -333,8 +330,8 @@ class AnnotationSession:
         view = self._usable(v)
         s = view.state
         chosen = view.chosen(s.level, s.clicks) if view.pyramid is not None else []
-        return {"level": s.level, "clicks": _round(s.clicks),
-                "proximal_polygon": _round(s.proximal), "distal_polygon": _round(s.distal),
+        return {"level": s.level, "clicks": point_rows(s.clicks),
+                "proximal_polygon": point_rows(s.proximal), "distal_polygon": point_rows(s.distal),
                 "chosen": chosen,
                 "note": f"edited; started from: {view.note}" if view.edited else view.note,
                 "clicks_elsewhere": int(np.sum(~view.in_window(s.clicks)))
@@ -552,9 +549,9 @@ class AnnotationSession:
             s = view.state
             if view.pyramid is not None:
                 table["level"] = "auto" if s.auto else int(s.level)
-                table["clicks"] = _round(s.clicks)
-            table["proximal_polygon"] = _round(s.proximal)
-            table["distal_polygon"] = _round(s.distal)
+                table["clicks"] = point_rows(s.clicks)
+            table["proximal_polygon"] = point_rows(s.proximal)
+            table["distal_polygon"] = point_rows(s.distal)
         text = tomlkit.dumps(doc)
         tmp = self.path.with_name(f".{self.path.name}.annotate.tmp")
         tmp.write_text(text)
