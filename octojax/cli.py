@@ -245,32 +245,40 @@ def cmd_refine(args) -> int:
     import jax
     import numpy as np
 
-    from octojax.io import write_calibration
+    from octojax.io import read_calibration, write_calibration
     from octojax.io.config import load_config
     from octojax.pipeline import PipelineParams, load_recording, load_silhouettes, track
     from octojax.refine import refine_rig
 
-    jax.config.update("jax_enable_x64", True)  # LM on camera parameters wants float64
+    if args.length is not None and not args.length > 0:
+        raise InputError(f"--length must be the backbone's length in world units (mm), a "
+                         f"positive number; got {args.length}.")
+    if args.max_steps < 1:
+        raise InputError(f"--max-steps must be at least 1; got {args.max_steps}.")
     config = load_config(args.config)
     recording = load_recording(config)
     progress = _Progress()
     masks = load_silhouettes(config, recording, progress)
     params = PipelineParams.from_config(config)
+    # tracked as `octojax track` tracks (float32: the same 2D backbones, the same compiled
+    # kernels); the LM on camera parameters wants float64
     result = track(recording, list(config.annotations), masks, params, progress)
+    jax.config.update("jax_enable_x64", True)
+    rig = read_calibration(config.calibration)
     progress("refining the cameras", 0, 1)
-    fit = refine_rig(recording.rig, result.points2d, result.valid2d, known_length=args.length,
-                     params=params.reconstruction, max_steps=args.max_steps,
-                     method=args.method)
+    fit = refine_rig(rig, np.asarray(result.points2d, np.float64), result.valid2d,
+                     known_length=args.length, params=params.reconstruction,
+                     max_steps=args.max_steps, method=args.method)
     progress("refining the cameras", 1, 1)
     args.out.mkdir(parents=True, exist_ok=True)
     path = write_calibration(fit.rig, args.out / "calibration_refined.toml")
-    before, after = recording.rig.cameras, fit.rig.cameras
+    before, after = rig.cameras, fit.rig.cameras
     changes = {
         name: {"focal_%": (100 * (np.asarray(after.focal[v]) / np.asarray(before.focal[v]) - 1)
                            ).tolist(),
                "principal_px": np.asarray(after.principal[v] - before.principal[v]).tolist(),
                "centre_mm": float(np.linalg.norm(np.asarray(after.center[v] - before.center[v])))}
-        for v, name in enumerate(recording.rig.names)}
+        for v, name in enumerate(rig.names)}
     report = {"config": str(args.config), "method": args.method, "known_length": args.length,
               "scale": fit.scale,
               "residuals_before_px": fit.before, "residuals_after_px": fit.after,

@@ -148,6 +148,31 @@ def test_an_empty_silhouette_is_flagged_and_the_run_goes_on(demo, tmp_path):
     assert load_silhouettes(config, recording).shape == recording.videos.shape
 
 
+def test_refine_command_writes_a_calibration_and_a_report(demo, tmp_path, capsys):
+    """`octojax refine CONFIG --out DIR`: tracks the config (as `octojax track` does), refines
+    its cameras, writes a calibration the configs read and refine.json; a wrong --length is
+    refused before any work."""
+    from octojax.io import read_calibration
+
+    cfg, out = demo / "scene" / "config.toml", tmp_path / "refined"
+    assert main(["refine", str(cfg), "--out", str(out), "--length", "-3"]) == 2
+    assert "--length must be" in capsys.readouterr().err and not out.exists()
+    assert main(["refine", str(cfg), "--out", str(out), "--length", "150", "--method", "curves",
+                 "--max-steps", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "backbone residuals: curve" in printed and "calibration_refined.toml" in printed
+    report = json.loads((out / "refine.json").read_text())
+    assert report["method"] == "curves" and report["known_length"] == 150.0
+    assert 1 <= report["steps"] <= 2 and set(report["cameras"]) == {"cam0", "cam1"}
+    for key in ("curve_px", "ends_px"):
+        assert np.isfinite(report["residuals_before_px"][key])
+        assert np.isfinite(report["residuals_after_px"][key])
+    refined, initial = read_calibration(out / "calibration_refined.toml"), read_calibration(
+        load_config(cfg).calibration)
+    assert refined.names == initial.names and refined.image_sizes == initial.image_sizes
+    assert np.all(np.isfinite(np.asarray(refined.cameras.focal)))
+
+
 def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path, capsys):
     """`octojax segment`: SWA from the config's clicks (here at a quarter of the size)."""
     def swa(doc, scene):
