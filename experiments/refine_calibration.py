@@ -18,8 +18,9 @@ baseline as the scale. Printed: the 3D backbone error
 perturbed and refined cameras, and the camera-parameter errors before and after.
 
 The world frame itself (where camera 0 stands) cannot be seen from the arm, so the 3D error is
-measured after one rigid alignment of the whole recording to the truth (the same alignment for
-every rig, the true one included); the raw error in the world frame is printed beside it.
+measured after a rigid alignment of each rig's whole recording to the truth (trimmed ICP, see
+:func:`backbone_error`: never worse than no alignment); the raw error in the world frame is
+printed beside it.
 Camera errors are relative to camera 0: focal length (% mean absolute), principal point (px),
 relative rotation (°) and camera centre (mm, after the same alignment).
 """
@@ -89,20 +90,36 @@ def _nearest_on(points, polyline):
 
 def backbone_error(points, truth, align=True):
     """Median distance (mm) of valid reconstructed points (T, N, 3) to the true backbones
-    (T, n, 3), after a rigid alignment of the whole recording (ICP on closest points), and
-    the alignment (R, t)."""
+    (T, n, 3), after a rigid alignment of the whole recording, and the alignment (R, t).
+
+    The alignment is ICP on closest points: 10 plain rounds (they bring in a rig that is far
+    off), then 20 trimmed ones (each fits the pairs within twice the median distance, so a few
+    far points — a tip cut short in one view — do not drag the whole recording). The reported
+    one is the visited alignment (the identity included) with the lowest median: aligning
+    never makes a rig look worse than in the world frame."""
     ok = np.all(np.isfinite(points), -1)
     frames = [t for t in range(len(points)) if ok[t].any()]
+
+    def median(R, tr):
+        return float(np.median(np.concatenate(
+            [curve_distances(points[t][ok[t]] @ R.T + tr, truth[t]) for t in frames])))
+
+    best = (median(np.eye(3), np.zeros(3)), np.eye(3), np.zeros(3))
+    if not align:
+        return best[0], (best[1], best[2])
+    # plain ICP first (it finds rigs that are far off), then trimmed from there
     R, tr = np.eye(3), np.zeros(3)
-    if align:
-        for _ in range(10):
-            A = np.concatenate([points[t][ok[t]] @ R.T + tr for t in frames])
-            B = np.concatenate([_nearest_on(points[t][ok[t]] @ R.T + tr, truth[t])
-                                for t in frames])
-            dR, dt = _kabsch(A, B)
-            R, tr = dR @ R, dR @ tr + dt
-    d = np.concatenate([curve_distances(points[t][ok[t]] @ R.T + tr, truth[t]) for t in frames])
-    return float(np.median(d)), (R, tr)
+    for k in range(30):
+        A = np.concatenate([points[t][ok[t]] @ R.T + tr for t in frames])
+        B = np.concatenate([_nearest_on(points[t][ok[t]] @ R.T + tr, truth[t]) for t in frames])
+        d = np.linalg.norm(A - B, axis=1)
+        near = d <= 2 * np.median(d) + 1e-12 if k >= 10 else np.ones(len(d), bool)
+        dR, dt = _kabsch(A[near], B[near])
+        R, tr = dR @ R, dR @ tr + dt
+        e = median(R, tr)
+        if e < best[0]:
+            best = (e, R, tr)
+    return best[0], (best[1], best[2])
 
 
 def camera_errors(rig: Rig, truth: Rig, align) -> dict[str, float]:
