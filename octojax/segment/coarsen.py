@@ -161,8 +161,10 @@ def _fine_pairs(graph: Graph, P: Interpolation):
 
 @jax.jit
 def count_terms(graph: Graph, P: Interpolation):
-    """Host helper: the number of nonzero terms ``w_ij P_iK P_jL`` of Pᵀ W P."""
-    return jnp.sum(_fine_pairs(graph, P)[3])
+    """Host helper: the number of nonzero terms ``w_ij P_iK P_jL`` of Pᵀ W P, and of the
+    fine pairs (undirected edges and internal couplings) they come from."""
+    count = _fine_pairs(graph, P)[3]
+    return jnp.sum(count), jnp.sum(count > 0)
 
 
 def _mix(x):
@@ -170,82 +172,118 @@ def _mix(x):
     return (x ^ (x >> 15)).astype(jnp.int32)
 
 
-def _probe_rounds(owner, ids, a, b, h, done, key_a, key_b, stop):
-    """Linear-probing rounds for the pairs ``(a, b)`` (indices ``ids`` into ``key_a, key_b``;
-    first probe ``h``) until at most ``stop`` are left without a slot: each claims its probe
-    slot if empty (the lowest index wins) and is done once the slot's owner holds its pair."""
-    size, n = owner.shape[0], key_a.shape[0]
+class _Table(eqx.Module):
+    """An open-addressing hash table of undirected coarse pairs (K < L): ``lo, hi`` (S,) the
+    keys (−1: empty), ``owner`` (S,) the claimant that won each slot, ``weight`` (S,) the
+    summed terms; S a power of two."""
+
+    lo: Int[Array, " S"]
+    hi: Int[Array, " S"]
+    owner: Int[Array, " S"]
+    weight: Float[Array, " S"]
+
+
+def _probe_rounds(table: _Table, a, b, h, done, stop: int, max_rounds: int):
+    """Linear-probing rounds for the pairs ``(a, b)`` (first probe ``h``; ``done`` rows
+    skip) until at most ``stop`` are left, or after ``max_rounds``: each pair claims its
+    probe slot if empty (the lowest row wins and writes its key) and is placed once the slot
+    holds its key. A slot is claimed once, ever, so ``owner`` needs no reset. Returns the
+    table, each pair's probe offset, and which pairs are placed."""
+    size, n = table.lo.shape[0], a.shape[0]
+    ids = jnp.arange(n, dtype=jnp.int32)
 
     def body(state):
-        owner, probe, done = state
+        lo, hi, owner, probe, done, k = state
         p = (h + probe) & (size - 1)
-        claim = ~done & (owner[p] == n)
+        claim = ~done & (lo[p] < 0)
         owner = owner.at[jnp.where(claim, p, size)].min(ids, mode="drop")
-        o = owner[p]
-        oc = jnp.minimum(o, n - 1)
-        done = done | ((o < n) & (key_a[oc] == a) & (key_b[oc] == b))
-        return owner, jnp.where(done, probe, probe + 1), done
+        win = jnp.where(claim & (owner[p] == ids), p, size)
+        lo, hi = lo.at[win].set(a, mode="drop"), hi.at[win].set(b, mode="drop")
+        done = done | ((lo[p] == a) & (hi[p] == b))
+        return lo, hi, owner, jnp.where(done, probe, probe + 1), done, k + 1
 
-    return lax.while_loop(lambda s: jnp.sum(~s[2]) > stop, body,
-                          (owner, jnp.zeros(a.shape, jnp.int32), done))
+    lo, hi, owner, probe, done, _ = lax.while_loop(
+        lambda s: (jnp.sum(~s[4]) > stop) & (s[5] < max_rounds), body,
+        (table.lo, table.hi, table.owner, jnp.zeros(a.shape, jnp.int32), done,
+         jnp.zeros((), jnp.int32)))
+    return _Table(lo, hi, owner, table.weight), probe, done
 
 
-def _hash_slots(a, b, active, n_rows: int, size: int):
-    """One slot of a table of ``size`` (a power of two, at least the number of distinct
-    pairs) per active pair (a, b), ``a < n_rows``, equal pairs sharing theirs: open addressing
-    with linear probing, all pairs at once in parallel rounds. The first probe of (a, b) lies
-    in a's own stretch of the table (``size / n_rows`` slots), so neighbouring aggregates hit
-    nearby memory. After the first rounds the few pairs still probing are gathered into a
-    short array. Returns (slot, owner): owner[s] = index of the pair that holds slot s, or
-    ``len(a)`` for an empty slot."""
-    n = a.shape[0]
+def _insert(table: _Table, a, b, v, active, n_rows: int):
+    """Add the terms ``v`` of the pairs ``(a, b)`` (``a < n_rows``; ``active`` ones) into the
+    table, equal pairs into one slot. The first probe of (a, b) lies in a's own stretch of
+    the table (``S / n_rows`` slots), so neighbouring aggregates hit nearby memory. Rounds
+    run over all pairs until few are left, then over those few gathered into a short array.
+    Returns the table and whether every active pair found a slot (False: the table is full)."""
+    size, n = table.lo.shape[0], a.shape[0]
     stride = max(size // n_rows, 1)
     h = (a * stride + (_mix(b) & (stride - 1))) & (size - 1)
-    ids = jnp.arange(n, dtype=jnp.int32)
-    owner = jnp.full((size,), n, jnp.int32)
     few = max(n // 16, 8)
-    owner, probe, done = _probe_rounds(owner, ids, a, b, h, ~active, a, b, few)
-    # the stragglers (at most `few`), padded with index n (done, out of range)
+    # full passes while more than `few` are left, then passes over those few; a table too
+    # full for these round limits reports it (the caller grows it)
+    table, probe, done = _probe_rounds(table, a, b, h, ~active, few, 64)
     pos = jnp.where(~done, jnp.cumsum(~done) - 1, few)
-    idx = jnp.full((few + 1,), n, jnp.int32).at[pos].set(ids)[:few]
+    idx = jnp.full((few + 1,), n, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32),
+                                                        mode="drop")[:few]
     ic = jnp.minimum(idx, n - 1)
-    owner, p2, _ = _probe_rounds(owner, idx, a[ic], b[ic], (h[ic] + probe[ic]) & (size - 1),
-                                 idx == n, a, b, 0)
+    table, p2, done2 = _probe_rounds(table, a[ic], b[ic], (h[ic] + probe[ic]) & (size - 1),
+                                     idx == n, 0, 1024)
     probe = probe.at[idx].add(p2, mode="drop")
-    return (h + probe) & (size - 1), owner
+    placed = jnp.all(done2) & (jnp.sum(~done) <= few)
+    slot = jnp.where(active, (h + probe) & (size - 1), size)
+    return eqx.tree_at(lambda t: t.weight, table,
+                       table.weight.at[slot].add(v, mode="drop")), placed
 
 
-@functools.partial(jax.jit, static_argnames=("n_coarse", "n_terms"))
-def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_terms: int,
-                    alpha_intensity, drop):
-    """Every term of Pᵀ W P (``n_terms``: at least :func:`count_terms`): the diagonal summed
-    per aggregate, the off-diagonal per undirected pair (K < L) in a hash table of
-    ``n_terms`` slots; volumes, features, cut, re-weighted couplings, and which pairs stay."""
+@functools.partial(jax.jit, static_argnames=("n_coarse", "chunk", "size"))
+def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int, chunk: int,
+                    size: int, alpha_intensity, drop):
+    """Every term of Pᵀ W P, ``chunk`` terms at a time (``n_chunks · chunk`` at least
+    :func:`count_terms`): the diagonal summed per aggregate, the off-diagonal per
+    undirected pair (K < L) in a hash table of ``size`` slots; then volumes, features, cut,
+    re-weighted couplings, which pairs stay, and whether the table held every pair."""
     i, j, w, count, nnz = _fine_pairs(graph, P)
+    # the pairs with terms, first: one chunk's terms then lie within chunk + 1 consecutive
+    # pairs (padded with empty ones past the end, to slice them)
+    n = i.shape[0] + chunk + 1
+    pos = jnp.where(count > 0, jnp.cumsum(count > 0) - 1, n)
+    i, j, w, count = (jnp.zeros((n,), x.dtype).at[pos].set(x, mode="drop")
+                      for x in (i, j, w, count))
     start = jnp.cumsum(count) - count
-    # term t belongs to the fine pair whose first term is the last start ≤ t
-    marker = jnp.zeros((n_terms,), jnp.int32).at[jnp.where(count > 0, start, n_terms)].max(
-        jnp.arange(i.shape[0], dtype=jnp.int32), mode="drop")
-    e = lax.cummax(marker)
-    t = jnp.arange(n_terms, dtype=start.dtype)
-    ok = t < jnp.sum(count)
-    local = (t - start[e]).astype(jnp.int32)
-    nj = jnp.maximum(nnz[j[e]], 1)
-    a, b = local // nj, local % nj
-    K, L = P.cols[i[e], a], P.cols[j[e], b]
-    v = jnp.where(ok, w[e] * P.vals[i[e], a] * P.vals[j[e], b], 0.0)
-    # each undirected fine pair stands for w_ij and w_ji: twice on the diagonal, and once per
-    # orientation of an off-diagonal coarse pair (both orientations share one table entry)
-    diag = jax.ops.segment_sum(jnp.where(K == L, 2.0 * v, 0.0), K, n_coarse)
-    off = ok & (K != L) & (v > 0)
-    lo, hi = jnp.minimum(K, L), jnp.maximum(K, L)
-    slot, owner = _hash_slots(lo, hi, off, n_coarse, n_terms)
-    wc = jax.ops.segment_sum(jnp.where(off, v, 0.0), jnp.where(off, slot, n_terms),
-                             n_terms + 1)[:n_terms]
-    used = owner < n_terms
-    rep = jnp.minimum(owner, n_terms - 1)
-    lo, hi = jnp.where(used, lo[rep], 0), jnp.where(used, hi[rep], 0)
-    wc = jnp.where(used, wc, 0.0)
+    total = jnp.sum(count)
+    t = jnp.arange(chunk, dtype=start.dtype)
+
+    def one_chunk(c, state):
+        table, diag, placed = state
+        t0 = c * chunk
+        first = jnp.searchsorted(start, t0, side="right") - 1  # the pair holding term t0
+        ci, cj, cw, cn, cs = (lax.dynamic_slice_in_dim(x, first, chunk + 1)
+                              for x in (i, j, w, count, start))
+        # term t0 + t belongs to the chunk's pair whose first term is the last start ≤ it
+        at = jnp.where(cn > 0, jnp.maximum(cs - t0, 0), chunk)
+        e = lax.cummax(jnp.zeros((chunk,), jnp.int32).at[at].max(
+            jnp.arange(chunk + 1, dtype=jnp.int32), mode="drop"))
+        ok = t0 + t < total
+        local = (t0 + t - cs[e]).astype(jnp.int32)
+        nj = jnp.maximum(nnz[cj[e]], 1)
+        a, b = local // nj, local % nj
+        K, L = P.cols[ci[e], a], P.cols[cj[e], b]
+        v = jnp.where(ok, cw[e] * P.vals[ci[e], a] * P.vals[cj[e], b], 0.0)
+        # each undirected fine pair stands for w_ij and w_ji: twice on the diagonal, and once
+        # per orientation of an off-diagonal coarse pair (both share one table entry)
+        diag = diag.at[jnp.where(K == L, K, n_coarse)].add(2.0 * v, mode="drop")
+        off = ok & (K != L) & (v > 0)
+        table, fits = _insert(table, jnp.minimum(K, L), jnp.maximum(K, L), v, off, n_coarse)
+        return table, diag, placed & fits
+
+    empty = jnp.full((size,), -1, jnp.int32)
+    table = _Table(empty, empty, jnp.full((size,), jnp.iinfo(jnp.int32).max, jnp.int32),
+                   jnp.zeros((size,), w.dtype))
+    table, diag, placed = lax.fori_loop(
+        0, n_chunks, one_chunk, (table, jnp.zeros((n_coarse,), w.dtype), jnp.array(True)))
+    used = table.lo >= 0
+    lo, hi = jnp.maximum(table.lo, 0), jnp.maximum(table.hi, 0)
+    wc = jnp.where(used, table.weight, 0.0)
     cut = jax.ops.segment_sum(wc, lo, n_coarse) + jax.ops.segment_sum(wc, hi, n_coarse)
     pv = P.vals * graph.volume[:, None]  # (N, m) P_iK V_i
     rows = P.cols.reshape(-1)
@@ -256,7 +294,7 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_terms: int,
     strongest = jnp.maximum(jax.ops.segment_max(wr, lo, n_coarse),
                             jax.ops.segment_max(wr, hi, n_coarse))
     keep = used & (wr > 0) & (wr >= drop * jnp.minimum(strongest[lo], strongest[hi]))
-    return lo, hi, wr, wc, keep, diag, vol, feats, cut
+    return (lo, hi, wr, wc, keep, diag, vol, feats, cut), placed
 
 
 @functools.partial(jax.jit, static_argnames="n_pairs")
@@ -273,7 +311,8 @@ def _compact(lo, hi, wr, wc, keep, diag, vol, feats, n_valid, n_pairs: int) -> G
 
 
 def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: float = 20.0,
-             drop: float = 0.0) -> tuple[Graph, Float[Array, " Nc"]]:
+             drop: float = 0.0, chunk: int = 1 << 21,
+             table: int | None = None) -> tuple[Graph, Float[Array, " Nc"]]:
     """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut (host
     function; three jitted steps).
 
@@ -289,11 +328,29 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     weaker than ``drop`` × the strongest of both its ends is dropped *(ours: keeps coarse
     graphs sparse in 3D, where Galerkin products fill in)*; ``alpha_intensity = drop = 0``
     gives Pᵀ W P itself.
+
+    The terms are summed ``chunk`` at a time into one table, so memory follows the number
+    of distinct coarse pairs, not of terms; ``table``: its initial number of slots (a power
+    of two; by default twice the fine pairs), doubled until every pair fits.
     """
-    n_terms = bucket(int(count_terms(graph, P)), 1 << 16)
-    *table, cut = _galerkin_table(graph, P, n_coarse, n_terms, alpha_intensity, drop)
-    n_pairs = bucket(int(jnp.sum(table[4])), 1 << 13)
-    return _compact(*table, P.n_coarse, n_pairs), cut
+    n_terms, n_fine = (int(k) for k in count_terms(graph, P))
+    chunk = min(bucket(n_terms, 1 << 12), chunk)
+    n_chunks = -(-max(n_terms, 1) // chunk)
+    # distinct coarse pairs: at most the terms, and measured 0.3–1.3× the fine pairs; a
+    # table at most about half full keeps probing short. One too small is doubled.
+    size = bucket(min(n_terms, 2 * n_fine) + n_coarse, 1 << 12) if table is None else \
+        bucket(table)
+    while True:
+        (*pairs, cut), placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size,
+                                                alpha_intensity, drop)
+        if bool(placed):
+            break
+        if size > 4 * n_terms:  # at most a quarter full, yet not placed: cannot happen
+            raise RuntimeError(f"Galerkin hash table of {size} slots could not hold the "
+                               f"pairs of {n_terms} terms; please report this.")
+        size *= 2
+    n_pairs = bucket(int(jnp.sum(pairs[4])), 1 << 13)
+    return _compact(*pairs, P.n_coarse, n_pairs), cut
 
 
 def bucket(n: int, least: int = 8) -> int:

@@ -86,6 +86,20 @@ def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
     assert np.allclose(np.asarray(lv.graph.volume), P.T @ np.ones(P.shape[0]))
 
 
+@pytest.mark.parametrize("level", [0, 1])
+def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level):
+    # many chunks of a few terms, a table far too small at first (doubled until it fits)
+    pyr, _, _ = pyramid
+    lv = pyr.levels[level]
+    args = (lv.coarsened, lv.P, lv.graph.n_nodes)
+    whole, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
+    parts, cut2 = galerkin(*args, alpha_intensity=0.0, drop=0.0, chunk=64, table=8)
+    assert np.allclose(dense_weights(parts, plain=True), dense_weights(whole, plain=True),
+                       atol=1e-12)
+    assert np.allclose(np.asarray(cut2), np.asarray(cut), atol=1e-12)
+    assert np.allclose(np.asarray(parts.features), np.asarray(whole.features))
+
+
 def test_saliency_matches_the_finest_graph(pyramid):
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
