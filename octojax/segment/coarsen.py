@@ -64,20 +64,17 @@ def select_seeds(graph: Graph, beta: float = 0.2, max_rounds: int = 64) -> Bool[
         return graph.valid & ~seeds & (to_c < beta * strength)
 
     def body(state):
-        seeds, k = state
-        un = unsatisfied(seeds)
+        seeds, un, k = state
         pri = jax.ops.segment_sum(w * un[dst], src, N)
         pri = pri / jnp.maximum(jnp.max(pri), _TINY) + 1e-3 * noise
         rival = jax.ops.segment_max(jnp.where(un[dst] & (w > 0), pri[dst], -1.0), src, N)
-        return seeds | (un & (pri > rival)), k + 1
+        seeds = seeds | (un & (pri > rival))
+        return seeds, unsatisfied(seeds), k + 1
 
-    def cond(state):
-        seeds, k = state
-        return jnp.any(unsatisfied(seeds)) & (k < max_rounds)
-
-    seeds, _ = lax.while_loop(cond, body, (isolated, jnp.zeros((), jnp.int32)))
+    seeds, un, _ = lax.while_loop(lambda s: jnp.any(s[1]) & (s[2] < max_rounds), body,
+                                  (isolated, unsatisfied(isolated), jnp.zeros((), jnp.int32)))
     # whatever is left after max_rounds (never seen in practice) becomes a seed: β then holds
-    return seeds | unsatisfied(seeds)
+    return seeds | un
 
 
 @jax.jit
@@ -116,7 +113,10 @@ def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpo
         hit = free & (first[src] == eid)
         return jnp.where(hit, k, rank), free & ~hit
 
-    rank, _ = lax.fori_loop(0, m, take_first, (jnp.full((E,), m, jnp.int32), use))
+    rank, _, _ = lax.while_loop(
+        lambda s: jnp.any(s[1]) & (s[2] < m),
+        lambda s: (*take_first(s[2], s[:2]), s[2] + 1),
+        (jnp.full((E,), m, jnp.int32), use, jnp.zeros((), jnp.int32)))
     cols = jnp.zeros((N, m + 1), jnp.int32).at[src, rank].set(coarse_index[dst])
     vals = jnp.zeros((N, m + 1), w.dtype).at[src, rank].set(jnp.where(use, w, 0.0))
     cols, vals = cols[:, :m], vals[:, :m]
@@ -147,15 +147,15 @@ def _left_align(cols, vals):
 
 def _fine_pairs(graph: Graph, P: Interpolation):
     """The fine couplings Galerkin sums over, each undirected edge once: (i, j, w, count)
-    for every edge with i < j, then every node's internal coupling as (i, i, W_ii / 2); count
-    = the terms ``P_iK P_jL`` it makes (nonzero entries of row i × row j)."""
-    N = graph.n_nodes
+    for every edge with i < j (the first half of the edges), then every node's internal
+    coupling as (i, i, W_ii / 2); count = the terms ``P_iK P_jL`` it makes (nonzero entries
+    of row i × row j)."""
+    N, half = graph.n_nodes, graph.src.shape[0] // 2
     nnz = jnp.sum(P.vals > 0, axis=1).astype(jnp.int32)
     node = jnp.arange(N, dtype=jnp.int32)
-    i = jnp.concatenate([graph.src, node])
-    j = jnp.concatenate([graph.dst, node])
-    w = jnp.concatenate([jnp.where(graph.src < graph.dst, graph.plain, 0.0),
-                         0.5 * graph.internal])
+    i = jnp.concatenate([graph.src[:half], node])
+    j = jnp.concatenate([graph.dst[:half], node])
+    w = jnp.concatenate([graph.plain[:half], 0.5 * graph.internal])
     return i, j, w, jnp.where(w > 0, nnz[i] * nnz[j], 0), nnz
 
 
@@ -175,7 +175,7 @@ def _mix(x):
 class _Table(eqx.Module):
     """An open-addressing hash table of undirected coarse pairs (K < L): ``lo, hi`` (S,) the
     keys (−1: empty), ``owner`` (S,) the claimant that won each slot, ``weight`` (S,) the
-    summed terms; S a power of two."""
+    summed terms."""
 
     lo: Int[Array, " S"]
     hi: Int[Array, " S"]
@@ -194,7 +194,7 @@ def _probe_rounds(table: _Table, a, b, h, done, stop: int, max_rounds: int):
 
     def body(state):
         lo, hi, owner, probe, done, k = state
-        p = (h + probe) & (size - 1)
+        p = (h + probe) % size
         claim = ~done & (lo[p] < 0)
         owner = owner.at[jnp.where(claim, p, size)].min(ids, mode="drop")
         win = jnp.where(claim & (owner[p] == ids), p, size)
@@ -209,15 +209,16 @@ def _probe_rounds(table: _Table, a, b, h, done, stop: int, max_rounds: int):
     return _Table(lo, hi, owner, table.weight), probe, done
 
 
-def _insert(table: _Table, a, b, v, active, n_rows: int):
-    """Add the terms ``v`` of the pairs ``(a, b)`` (``a < n_rows``; ``active`` ones) into the
-    table, equal pairs into one slot. The first probe of (a, b) lies in a's own stretch of
-    the table (``S / n_rows`` slots), so neighbouring aggregates hit nearby memory. Rounds
-    run over all pairs until few are left, then over those few gathered into a short array.
-    Returns the table and whether every active pair found a slot (False: the table is full)."""
+def _insert(table: _Table, a, b, v, active, n_rows):
+    """Add the terms ``v`` of the pairs ``(a, b)`` (``a < n_rows``, traced; ``active`` ones)
+    into the table, equal pairs into one slot. The first probe of (a, b) lies in a's own
+    stretch of the table (``S / n_rows`` slots), so neighbouring aggregates hit nearby
+    memory. Rounds run over all pairs until few are left, then over those few gathered into
+    a short array. Returns the table and whether every active pair found a slot (False: the
+    table is full)."""
     size, n = table.lo.shape[0], a.shape[0]
-    stride = max(size // n_rows, 1)
-    h = (a * stride + (_mix(b) & (stride - 1))) & (size - 1)
+    stride = jnp.maximum(size // jnp.maximum(n_rows, 1), 1).astype(jnp.int32)
+    h = (a * stride + (_mix(b) & 0x7FFFFFFF) % stride) % size
     few = max(n // 16, 8)
     # full passes while more than `few` are left, then passes over those few; a table too
     # full for these round limits reports it (the caller grows it)
@@ -226,11 +227,11 @@ def _insert(table: _Table, a, b, v, active, n_rows: int):
     idx = jnp.full((few + 1,), n, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32),
                                                         mode="drop")[:few]
     ic = jnp.minimum(idx, n - 1)
-    table, p2, done2 = _probe_rounds(table, a[ic], b[ic], (h[ic] + probe[ic]) & (size - 1),
+    table, p2, done2 = _probe_rounds(table, a[ic], b[ic], (h[ic] + probe[ic]) % size,
                                      idx == n, 0, 1024)
     probe = probe.at[idx].add(p2, mode="drop")
     placed = jnp.all(done2) & (jnp.sum(~done) <= few)
-    slot = jnp.where(active, (h + probe) & (size - 1), size)
+    slot = jnp.where(active, (h + probe) % size, size)
     return eqx.tree_at(lambda t: t.weight, table,
                        table.weight.at[slot].add(v, mode="drop")), placed
 
@@ -273,7 +274,8 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
         # per orientation of an off-diagonal coarse pair (both share one table entry)
         diag = diag.at[jnp.where(K == L, K, n_coarse)].add(2.0 * v, mode="drop")
         off = ok & (K != L) & (v > 0)
-        table, fits = _insert(table, jnp.minimum(K, L), jnp.maximum(K, L), v, off, n_coarse)
+        table, fits = _insert(table, jnp.minimum(K, L), jnp.maximum(K, L), v, off,
+                              P.n_coarse)
         return table, diag, placed & fits
 
     empty = jnp.full((size,), -1, jnp.int32)
@@ -330,16 +332,16 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     gives Pᵀ W P itself.
 
     The terms are summed ``chunk`` at a time into one table, so memory follows the number
-    of distinct coarse pairs, not of terms; ``table``: its initial number of slots (a power
-    of two; by default twice the fine pairs), doubled until every pair fits.
+    of distinct coarse pairs, not of terms; ``table``: its initial number of slots (by
+    default about twice the fine pairs), doubled until every pair fits.
     """
     n_terms, n_fine = (int(k) for k in count_terms(graph, P))
     chunk = min(bucket(n_terms, 1 << 12), chunk)
     n_chunks = -(-max(n_terms, 1) // chunk)
     # distinct coarse pairs: at most the terms, and measured 0.3–1.3× the fine pairs; a
     # table at most about half full keeps probing short. One too small is doubled.
-    size = bucket(min(n_terms, 2 * n_fine) + n_coarse, 1 << 12) if table is None else \
-        bucket(table)
+    size = bucket(min(n_terms, 2 * n_fine) + n_coarse, 1 << 12, fine=True) \
+        if table is None else table
     while True:
         (*pairs, cut), placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size,
                                                 alpha_intensity, drop)
@@ -349,14 +351,19 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
             raise RuntimeError(f"Galerkin hash table of {size} slots could not hold the "
                                f"pairs of {n_terms} terms; please report this.")
         size *= 2
-    n_pairs = bucket(int(jnp.sum(pairs[4])), 1 << 13)
+    n_pairs = bucket(int(jnp.sum(pairs[4])), 1 << 13, fine=True)
     return _compact(*pairs, P.n_coarse, n_pairs), cut
 
 
-def bucket(n: int, least: int = 8) -> int:
+def bucket(n: int, least: int = 8, fine: bool = False) -> int:
     """The padded size for n entries: the next power of two, at least ``least`` (a power of
-    two) — small levels then share their shapes, and compile once."""
-    return max(1 << int(np.ceil(np.log2(max(n, 1)))), least)
+    two) — small levels then share their shapes, and compile once. ``fine``: the next of
+    4, 5, 6, 7 × a power of two instead (at most 25 % padding, for the largest arrays)."""
+    p = max(1 << int(np.ceil(np.log2(max(n, 1)))), least)
+    if fine and p > least:
+        step = p // 8
+        return max(-(-n // step) * step, p // 2)
+    return p
 
 
 @jax.jit

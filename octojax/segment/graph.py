@@ -2,8 +2,9 @@
 sparse operations coarsening needs, with static (padded) sizes.
 
 A :class:`Graph` stores every undirected edge in both directions (``src → dst``), so sums over
-a node's neighbours are one ``segment_sum`` over ``src``. Padding edges have weight 0; padding
-nodes have ``valid`` False and volume 0.
+a node's neighbours are one ``segment_sum`` over ``src``: the first half of the edges holds
+each undirected edge once with ``src < dst``, the second half the same edges reversed.
+Padding edges have weight 0; padding nodes have ``valid`` False and volume 0.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def _voxel_graph(volume, alpha):
     N = T * H * W
     idx = jnp.arange(N, dtype=jnp.int32).reshape(T, H, W)
     I = volume.reshape(-1)
-    srcs, dsts, oks = [], [], []
+    los, his, oks = [], [], []
     for axis in range(3):
         n = volume.shape[axis]
         lo = jax.lax.slice_in_dim(idx, 0, n - 1, axis=axis) if n > 1 else None
@@ -79,10 +80,11 @@ def _voxel_graph(volume, alpha):
             a = a.at[:m].set(lo.reshape(-1))
             b = b.at[:m].set(hi.reshape(-1))
             ok = ok.at[:m].set(True)
-        srcs += [a, b]
-        dsts += [b, a]
-        oks += [ok, ok]
-    src, dst, ok = jnp.concatenate(srcs), jnp.concatenate(dsts), jnp.concatenate(oks)
+        los.append(a)
+        his.append(b)
+        oks.append(ok)
+    lo, hi, ok = jnp.concatenate(los), jnp.concatenate(his), jnp.concatenate(oks)
+    src, dst, ok = jnp.concatenate([lo, hi]), jnp.concatenate([hi, lo]), jnp.concatenate([ok, ok])
     w = jnp.where(ok, jnp.exp(-alpha * jnp.abs(I[src] - I[dst])), 0.0).astype(volume.dtype)
     tt, yy, xx = jnp.meshgrid(jnp.arange(T), jnp.arange(H), jnp.arange(W), indexing="ij")
     feats = jnp.stack([I, I * I, xx.reshape(-1), yy.reshape(-1), tt.reshape(-1)], axis=1)

@@ -96,7 +96,7 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         nc, capacity = seed_counts(g, seeds)
         if nc <= 1 or nc > params.min_shrink * n:
             break
-        P = interpolation(g, seeds, bucket(capacity, 16), params.sparsify)
+        P = interpolation(g, seeds, bucket(capacity, 8), params.sparsify)
         coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop)
         cols, vals = np.asarray(P.cols), np.asarray(P.vals)
         parent = cols[np.arange(len(cols)), np.argmax(vals, axis=1)]
