@@ -44,7 +44,7 @@ class SWAParams:
     beta: float = 0.2
     alpha_intensity: float = 20.0
     sparsify: bool = True
-    drop: float = 0.01
+    drop: float = 0.05
     min_shrink: float = 0.9
     max_levels: int = 30
 
