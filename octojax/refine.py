@@ -163,10 +163,11 @@ class RigRefinement(eqx.Module):
     curves3d: Float[Array, "T K 3"] | None = None
 
 
-class _BackboneFit(eqx.Module):
-    """The backbone residuals of :func:`refine_rig` as ``extra_residuals(cams, points)``: a
-    Module, so that the 2D backbones are traced arguments of the jitted fit (a closure would
-    bake them into the program as constants and recompile it on every call)."""
+class _Fit(eqx.Module):
+    """What both fits of :func:`refine_rig` hold: the 2D backbones, the initial intrinsics
+    (for the prior), the rig's static layout and the loss. A Module, so that the 2D backbones
+    are traced arguments of the jitted fit (a closure would bake them into the program as
+    constants and recompile it on every call)."""
 
     curves: Float[Array, "V T N 2"]
     valid: Bool[Array, "V T N"]
@@ -174,33 +175,38 @@ class _BackboneFit(eqx.Module):
     principal0: Float[Array, "V 2"]
     names: tuple = eqx.field(static=True)
     image_sizes: tuple = eqx.field(static=True)
-    params: ReconstructionParams
     loss: str = eqx.field(static=True)
     loss_scale: float = eqx.field(static=True)
     end_weight: float = eqx.field(static=True)
     prior: tuple[float, float] | None = eqx.field(static=True)
 
+    def weighted(self, cams, curve, ends, **more) -> dict:
+        """Curve and end residuals under the robust loss (ends × ``end_weight``), any
+        ``more`` terms, and the Gaussian prior on the intrinsics (none when ``prior`` is
+        None)."""
+        w = robust_weights(curve**2, self.loss, self.loss_scale)
+        we = robust_weights(jnp.sum(ends**2, -1, keepdims=True), self.loss, self.loss_scale)
+        out = {"curve": curve * w, "ends": self.end_weight * ends * we, **more}
+        if self.prior is not None:
+            sf, sp = self.prior
+            out["prior"] = ((cams.focal - self.focal0) / (sf * self.focal0),
+                            (cams.principal - self.principal0) / sp)
+        return out
+
+
+class _BackboneFit(_Fit):
+    """The backbone residuals of :func:`refine_rig` as ``extra_residuals(cams, points)``:
+    the reconstruction's residuals (epipolar matching and triangulation inside)."""
+
+    params: ReconstructionParams
+
     def __call__(self, cams, _points):
         rig = Rig(cams, self.names, self.image_sizes)
         r = backbone_residuals(rig, self.curves, self.valid, self.params)
-        return _weighted(self, cams, r.curve, r.ends)
+        return self.weighted(cams, r.curve, r.ends)
 
 
-def _weighted(fit, cams, curve, ends, **more) -> dict:
-    """The residuals of a fit (:class:`_BackboneFit`, :class:`_CurveFit`): curve and end
-    residuals under the robust loss (ends × ``end_weight``), any ``more`` terms, and the
-    Gaussian prior on the intrinsics (none when ``fit.prior`` is None)."""
-    w = robust_weights(curve**2, fit.loss, fit.loss_scale)
-    we = robust_weights(jnp.sum(ends**2, -1, keepdims=True), fit.loss, fit.loss_scale)
-    out = {"curve": curve * w, "ends": fit.end_weight * ends * we, **more}
-    if fit.prior is not None:
-        sf, sp = fit.prior
-        out["prior"] = ((cams.focal - fit.focal0) / (sf * fit.focal0),
-                        (cams.principal - fit.principal0) / sp)
-    return out
-
-
-class _CurveFit(eqx.Module):
+class _CurveFit(_Fit):
     """The residuals of ``method="curves"`` as ``extra_residuals(cams, points)``: the 3D
     backbones are free parameters, ``points`` (T·K, 3) = K points per frame, base → tip.
 
@@ -211,18 +217,8 @@ class _CurveFit(eqx.Module):
     evenly spaced without penalising bending. Smooth in the cameras and points: no matching.
     """
 
-    curves: Float[Array, "V T N 2"]
-    valid: Bool[Array, "V T N"]
     frame_ok: Bool[Array, " T"]
-    focal0: Float[Array, "V 2"]
-    principal0: Float[Array, "V 2"]
-    names: tuple = eqx.field(static=True)
-    image_sizes: tuple = eqx.field(static=True)
-    loss: str = eqx.field(static=True)
-    loss_scale: float = eqx.field(static=True)
-    end_weight: float = eqx.field(static=True)
     spacing_weight: float = eqx.field(static=True)
-    prior: tuple[float, float] | None = eqx.field(static=True)
 
     def __call__(self, cams, points):
         rig = Rig(cams, self.names, self.image_sizes)
@@ -240,7 +236,7 @@ class _CurveFit(eqx.Module):
         seg = jnp.sqrt(jnp.sum(jnp.diff(X, axis=1) ** 2, -1) + 1e-24)  # (T, K − 1)
         spacing = jnp.diff(seg, axis=1) / jnp.mean(seg, axis=1, keepdims=True)
         spacing = jnp.where(self.frame_ok[:, None], spacing, 0.0)
-        return _weighted(self, cams, d, ends, spacing=self.spacing_weight * spacing)
+        return self.weighted(cams, d, ends, spacing=self.spacing_weight * spacing)
 
 
 def refine_rig(
@@ -316,17 +312,16 @@ def refine_rig(
         raise InputError(f"`n_curve_points` must be at least 3; got {n_curve_points}.")
     cams0 = rig.cameras
     prior = intrinsics_prior if refine_intrinsics else None
+    common = dict(curves=curves, valid=valid, focal0=cams0.focal, principal0=cams0.principal,
+                  names=rig.names, image_sizes=rig.image_sizes, loss=loss,
+                  loss_scale=loss_scale, end_weight=end_weight, prior=prior)
     if method == "curves":
         X0 = _initial_curves(reconstruct(rig, curves, valid, params).points, n_curve_points)
-        extra = _CurveFit(curves, valid, before.frame_ok, cams0.focal, cams0.principal,
-                          rig.names, rig.image_sizes, loss, loss_scale, end_weight,
-                          spacing_weight, prior)
+        extra = _CurveFit(**common, frame_ok=before.frame_ok, spacing_weight=spacing_weight)
         points_world = X0.reshape(-1, 3)
         points_image = jnp.full((len(rig), points_world.shape[0], 2), jnp.nan)
     else:
-        extra = _BackboneFit(curves, valid, cams0.focal, cams0.principal, rig.names,
-                             rig.image_sizes, traced_floats(params), loss, loss_scale,
-                             end_weight, prior)
+        extra = _BackboneFit(**common, params=traced_floats(params))
     ba = refine_calibration(
         cams0, points_image, points_world,
         refine_points=method == "curves" or not with_points,
