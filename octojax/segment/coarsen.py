@@ -22,6 +22,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from octojax.errors import InputError
 from octojax.segment.graph import Graph
 
 _TINY = 1e-12
@@ -161,10 +162,11 @@ def _fine_pairs(graph: Graph, P: Interpolation):
 
 @jax.jit
 def count_terms(graph: Graph, P: Interpolation):
-    """Host helper: the number of nonzero terms ``w_ij P_iK P_jL`` of Pᵀ W P, and of the
-    fine pairs (undirected edges and internal couplings) they come from."""
+    """Host helper: the number of nonzero terms ``w_ij P_iK P_jL`` of Pᵀ W P (int32, and
+    approximately in floating point, to detect overflow), and of the fine pairs (undirected
+    edges and internal couplings) they come from."""
     count = _fine_pairs(graph, P)[3]
-    return jnp.sum(count), jnp.sum(count > 0)
+    return jnp.sum(count), jnp.sum(count.astype(jnp.float32)), jnp.sum(count > 0)
 
 
 def _mix(x):
@@ -335,7 +337,12 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     of distinct coarse pairs, not of terms; ``table``: its initial number of slots (by
     default about twice the fine pairs), doubled until every pair fits.
     """
-    n_terms, n_fine = (int(k) for k in count_terms(graph, P))
+    n_terms, approx, n_fine = count_terms(graph, P)
+    if float(approx) > 2**31 - 2 * chunk:  # term positions are int32
+        raise InputError(f"an SWA level has {float(approx):.3g} coupling terms, more than "
+                         "this implementation indexes (2³¹): segment in shorter time windows "
+                         "(`window`) or at a smaller `scale`.")
+    n_terms, n_fine = int(n_terms), int(n_fine)
     chunk = min(bucket(n_terms, 1 << 12), chunk)
     n_chunks = -(-max(n_terms, 1) // chunk)
     # distinct coarse pairs: at most the terms, and measured 0.3–1.3× the fine pairs; a

@@ -100,6 +100,16 @@ def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level
     assert np.allclose(np.asarray(parts.features), np.asarray(whole.features))
 
 
+def test_a_level_too_large_to_index_names_window_and_scale(pyramid, monkeypatch):
+    from octojax.segment import coarsen
+
+    pyr, _, _ = pyramid
+    lv = pyr.levels[0]
+    monkeypatch.setattr(coarsen, "count_terms", lambda g, P: (0, 3.0e9, 0))
+    with pytest.raises(InputError, match="window.*scale"):
+        galerkin(lv.coarsened, lv.P, lv.graph.n_nodes)
+
+
 def test_saliency_matches_the_finest_graph(pyramid):
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
