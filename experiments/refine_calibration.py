@@ -37,7 +37,6 @@ import numpy as np
 
 from octojax.geometry import Rig, rotation_matrix, rotation_vector
 from octojax.io.config import ViewAnnotation
-from octojax.metrics import curve_distances
 from octojax.pipeline import Recording, track
 from octojax.reconstruct import reconstruct
 from octojax.refine import refine_rig
@@ -99,26 +98,19 @@ def backbone_error(points, truth, align=True):
     never makes a rig look worse than in the world frame."""
     ok = np.all(np.isfinite(points), -1)
     frames = [t for t in range(len(points)) if ok[t].any()]
-
-    def median(R, tr):
-        return float(np.median(np.concatenate(
-            [curve_distances(points[t][ok[t]] @ R.T + tr, truth[t]) for t in frames])))
-
-    best = (median(np.eye(3), np.zeros(3)), np.eye(3), np.zeros(3))
-    if not align:
-        return best[0], (best[1], best[2])
-    # plain ICP first (it finds rigs that are far off), then trimmed from there
-    R, tr = np.eye(3), np.zeros(3)
-    for k in range(30):
+    R, tr, best = np.eye(3), np.zeros(3), None
+    for k in range(31 if align else 1):
         A = np.concatenate([points[t][ok[t]] @ R.T + tr for t in frames])
         B = np.concatenate([_nearest_on(points[t][ok[t]] @ R.T + tr, truth[t]) for t in frames])
-        d = np.linalg.norm(A - B, axis=1)
+        d = np.linalg.norm(A - B, axis=1)  # this alignment's distances to the truth
+        if best is None or np.median(d) < best[0]:
+            best = (float(np.median(d)), R, tr)
+        if k == 30 or not align:
+            break
+        # plain ICP first (it finds rigs that are far off), then trimmed from there
         near = d <= 2 * np.median(d) + 1e-12 if k >= 10 else np.ones(len(d), bool)
         dR, dt = _kabsch(A[near], B[near])
         R, tr = dR @ R, dR @ tr + dt
-        e = median(R, tr)
-        if e < best[0]:
-            best = (e, R, tr)
     return best[0], (best[1], best[2])
 
 
