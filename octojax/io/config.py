@@ -17,7 +17,7 @@ stage (defaults: the method's documented values). Paths are relative to the conf
 
     [segmentation]   # SWA on the videos (§3.1), from each view's level and clicks:
     scale = 0.5      # frames resized by this for the pyramid; window, overlap (frames);
-                     # alpha, beta, alpha_intensity, drop (SWAParams)
+                     # alpha, beta, alpha_intensity, drop, … (any SWAParams field)
     # or silhouettes from another tool, one per view (then no SWA):
     # masks = ["masks_cam0/", "masks_cam1.npz"]
 

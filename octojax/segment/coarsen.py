@@ -26,6 +26,7 @@ from octojax.errors import InputError
 from octojax.segment.graph import Graph
 
 _TINY = 1e-12
+_TIES = 1 - 1e-4  # relative slack of the drop test (float32 rounding is ~1e-7)
 
 
 class Interpolation(eqx.Module):
@@ -240,7 +241,7 @@ def _insert(table: _Table, a, b, v, active, n_rows):
 
 @functools.partial(jax.jit, static_argnames=("n_coarse", "chunk", "size"))
 def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int, chunk: int,
-                    size: int, alpha_intensity, drop):
+                    size: int, alphas, drop):
     """Every term of Pᵀ W P, ``chunk`` terms at a time (``n_chunks · chunk`` at least
     :func:`count_terms`): the diagonal summed per aggregate, the off-diagonal per
     undirected pair (K < L) in a hash table of ``size`` slots; then volumes, features, cut,
@@ -294,15 +295,30 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     vol = jax.ops.segment_sum(pv.reshape(-1), rows, n_coarse)
     feats = jax.ops.segment_sum((pv[..., None] * graph.features[:, None, :]).reshape(
         -1, graph.features.shape[1]), rows, n_coarse) / jnp.maximum(vol, _TINY)[:, None]
-    wr = wc * jnp.exp(-alpha_intensity * jnp.abs(feats[lo, 0] - feats[hi, 0]))
+    contrast = jnp.abs(_contrasts(feats[lo]) - _contrasts(feats[hi]))
+    wr = wc * jnp.exp(-alphas[0] * contrast[:, 0]) * jnp.exp(-alphas[1] * contrast[:, 1])
     strongest = jnp.maximum(jax.ops.segment_max(wr, lo, n_coarse),
                             jax.ops.segment_max(wr, hi, n_coarse))
-    keep = used & (wr > 0) & (wr >= drop * jnp.minimum(strongest[lo], strongest[hi]))
-    return (lo, hi, wr, wc, keep, diag, vol, feats, cut), placed
+    # ties kept: on flat regions (couplings exactly 1) many couplings sit exactly at the
+    # threshold, and which side a rounding error put them on changed the whole pyramid
+    keep = used & (wr > 0) & (wr >= (drop * _TIES) * jnp.minimum(strongest[lo], strongest[hi]))
+    # couplings dropped here or below stay in the cut of the aggregates at their ends
+    below = jax.ops.segment_sum((P.vals * graph.dropped[:, None]).reshape(-1), rows, n_coarse)
+    lost = jnp.where(used & ~keep, wc, 0.0)
+    dropped = below + jax.ops.segment_sum(lost, lo, n_coarse) + jax.ops.segment_sum(
+        lost, hi, n_coarse)
+    return (lo, hi, wr, wc, keep, diag, vol, feats, dropped, cut + below), placed
+
+
+def _contrasts(feats):
+    """(…, 2) the features coarse couplings are re-weighted by: mean intensity and intensity
+    standard deviation (from :data:`~octojax.segment.graph.FEATURES`)."""
+    std = jnp.sqrt(jnp.maximum(feats[..., 1] - feats[..., 0] ** 2, 0.0))
+    return jnp.stack([feats[..., 0], std], axis=-1)
 
 
 @functools.partial(jax.jit, static_argnames="n_pairs")
-def _compact(lo, hi, wr, wc, keep, diag, vol, feats, n_valid, n_pairs: int) -> Graph:
+def _compact(lo, hi, wr, wc, keep, diag, vol, feats, dropped, n_valid, n_pairs: int) -> Graph:
     """The kept pairs of the table as ``n_pairs`` undirected edges, both directions stored."""
     pos = jnp.where(keep, jnp.cumsum(keep) - 1, n_pairs)
     a = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(lo)[:n_pairs]
@@ -311,11 +327,11 @@ def _compact(lo, hi, wr, wc, keep, diag, vol, feats, n_valid, n_pairs: int) -> G
     c = jnp.zeros((n_pairs + 1,), wc.dtype).at[pos].set(wc)[:n_pairs]
     valid = jnp.arange(vol.shape[0]) < n_valid
     return Graph(jnp.concatenate([a, b]), jnp.concatenate([b, a]), jnp.concatenate([u, u]),
-                 valid, vol, feats, diag, jnp.concatenate([c, c]))
+                 valid, vol, feats, diag, jnp.concatenate([c, c]), dropped)
 
 
 def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: float = 20.0,
-             drop: float = 0.0, chunk: int = 1 << 21,
+             drop: float = 0.0, alpha_std: float = 0.0, chunk: int = 1 << 21,
              table: int | None = None) -> tuple[Graph, Float[Array, " Nc"]]:
     """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut (host
     function; three jitted steps).
@@ -325,18 +341,22 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     filled in parallel rounds, as XLA's CPU sort is ~10× slower)*; the off-diagonal goes to
     edges, the diagonal to ``internal``; ``cut`` (Nc,) = ``Σ_{L≠K} W_KL`` for the saliency.
     Volumes ``V_K = Σ_i P_iK V_i``, features ``Q_K = Σ_i P_iK V_i Q_i / V_K``. The returned
-    graph's ``weight`` is ``plain · exp(−alpha_intensity |ΔQ_intensity|)`` (§3.1's
-    re-weighting) *(ours: applied to the plain product at each level, not compounded over
-    levels — compounded, small differences in mean intensity along a shaded arm cut it into
-    isolated pieces)*, and a coupling
-    weaker than ``drop`` × the strongest of both its ends is dropped *(ours: keeps coarse
-    graphs sparse in 3D, where Galerkin products fill in)*; ``alpha_intensity = drop = 0``
-    gives Pᵀ W P itself.
+    graph's ``weight`` is ``plain · exp(−alpha_intensity |ΔQ_intensity| − alpha_std |Δσ_I|)``
+    (§3.1's re-weighting; σ_I the intensity's standard deviation inside the aggregate)
+    *(ours: applied to the plain product at each level, not compounded over levels —
+    compounded, small differences in mean intensity along a shaded arm cut it into isolated
+    pieces)*, and a coupling weaker than ``drop`` × the strongest of both its ends is dropped
+    *(ours: keeps coarse graphs sparse in 3D, where Galerkin products fill in)*;
+    ``alpha_intensity = alpha_std = drop = 0`` gives Pᵀ W P itself. The dropped couplings
+    are summed per aggregate into ``dropped`` and carried up (``Pᵀ dropped``); ``cut``
+    counts them, so Γ does not fall to 0 for an aggregate whose weak couplings were dropped
+    *(ours: they would be cut, or internal to a coarser aggregate; we count them as cut)*.
 
     The terms are summed ``chunk`` at a time into one table, so memory follows the number
     of distinct coarse pairs, not of terms; ``table``: its initial number of slots (by
     default about twice the fine pairs), doubled until every pair fits.
     """
+    alphas = jnp.asarray([alpha_intensity, alpha_std], graph.weight.dtype)
     n_terms, approx, n_fine = count_terms(graph, P)
     if float(approx) > 2**31 - 2 * chunk:  # term positions are int32
         raise InputError(f"an SWA level has {float(approx):.3g} coupling terms, more than "
@@ -351,7 +371,7 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
         if table is None else table
     while True:
         (*pairs, cut), placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size,
-                                                alpha_intensity, drop)
+                                                alphas, drop)
         if bool(placed):
             break
         if size > 4 * n_terms:  # at most a quarter full, yet not placed: cannot happen

@@ -29,7 +29,9 @@ class Graph(eqx.Module):
     couplings before this level's re-weighting — the Galerkin product sums these;
     valid : (N,) real nodes; volume : (N,) voxels per node (Σ of fine volumes);
     features : (N, 5) means of :data:`FEATURES` over the node's voxels; internal : (N,) the
-    coupling inside each aggregate (the diagonal of the Galerkin product; 0 for voxels).
+    coupling inside each aggregate (the diagonal of the Galerkin product; 0 for voxels);
+    dropped : (N,) the coupling to other nodes that sparsification removed, at this level or
+    below (0 for voxels; it still counts in the node's cut).
     """
 
     src: Int[Array, " E"]
@@ -40,6 +42,7 @@ class Graph(eqx.Module):
     features: Float[Array, "N 5"]
     internal: Float[Array, " N"]
     plain: Float[Array, " E"]
+    dropped: Float[Array, " N"]
 
     @property
     def n_nodes(self) -> int:
@@ -88,7 +91,8 @@ def _voxel_graph(volume, alpha):
     tt, yy, xx = jnp.meshgrid(jnp.arange(T), jnp.arange(H), jnp.arange(W), indexing="ij")
     feats = jnp.stack([I, I * I, xx.reshape(-1), yy.reshape(-1), tt.reshape(-1)], axis=1)
     return Graph(src, dst, w, jnp.ones((N,), bool), jnp.ones((N,), volume.dtype),
-                 feats.astype(volume.dtype), jnp.zeros((N,), volume.dtype), w)
+                 feats.astype(volume.dtype), jnp.zeros((N,), volume.dtype), w,
+                 jnp.zeros((N,), volume.dtype))
 
 
 def dense_weights(graph: Graph, plain: bool = False) -> np.ndarray:

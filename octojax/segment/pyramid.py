@@ -35,14 +35,19 @@ from octojax.segment.graph import Graph, voxel_graph
 class SWAParams:
     """alpha : intensity coupling exp(−alpha |ΔI|) on the finest graph (≈ 10);
     beta : the seed rule's strength (≈ 0.2); alpha_intensity : re-weighting of coarse
-    couplings by mean-intensity difference (≈ 20); sparsify : drop weak interpolation
-    weights; drop : drop coarse couplings weaker than this share of the strongest at
-    both their ends; min_shrink : stop when a level keeps more than this share of the nodes;
-    max_levels : at most this many levels above the voxels."""
+    couplings by mean-intensity difference (≈ 20); alpha_std, std_from : re-weighting by
+    the difference of the intensity's standard deviation inside the aggregates, from level
+    ``std_from`` on (§3.1's variance feature; 0: off — on the benchmark clips it did not
+    help, README); sparsify : drop weak interpolation weights; drop : drop coarse couplings
+    weaker than this share of the strongest at both their ends; min_shrink : stop when a
+    level keeps more than this share of the nodes; max_levels : at most this many levels
+    above the voxels."""
 
     alpha: float = 10.0
     beta: float = 0.2
     alpha_intensity: float = 20.0
+    alpha_std: float = 0.0
+    std_from: int = 1
     sparsify: bool = True
     drop: float = 0.05
     min_shrink: float = 0.9
@@ -97,7 +102,8 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         if nc <= 1 or nc > params.min_shrink * n:
             break
         P = interpolation(g, seeds, bucket(capacity, 8), params.sparsify)
-        coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop)
+        coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop,
+                               params.alpha_std if s >= params.std_from else 0.0)
         cols, vals = np.asarray(P.cols), np.asarray(P.vals)
         parent = cols[np.arange(len(cols)), np.argmax(vals, axis=1)]
         pyr.levels.append(Level(P, parent, nc, np.asarray(saliency(coarse, cut)),
@@ -134,19 +140,25 @@ def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
     return np.isin(lab, np.unique(lab[fi, yi, xi]))
 
 
-def auto_level(pyramid: Pyramid, clicks) -> int:
+def auto_level(pyramid: Pyramid, clicks, max_share: float = 0.5) -> int:
     """``level = "auto"``: the level at which the clicked segments are most salient — the
-    lowest mean scale-normalised saliency Γ·V^(1/3) (as :func:`normalized_saliency`) of the
-    segments containing the clicks. Finer levels cut the arm into pieces joined by strong
-    couplings (high Γ); coarser ones merge it with the background across its weak boundary
-    (Γ rises again). Fails when the arm's boundary is weaker than its internal texture."""
+    lowest mean saliency Γ (cut / internal coupling, with the couplings that sparsification
+    dropped still counted in the cut) of the segments containing the clicks — among the
+    levels where those segments hold at most ``max_share`` of the volume (more: they are the
+    background, and at the top of the pyramid nothing is left to cut from). Finer levels cut
+    the arm into pieces joined by strong couplings (high Γ); coarser ones merge it with the
+    background across its weakest boundary (Γ rises again). Fails when the arm's boundary is
+    weaker than its internal texture: then no level holds the arm as one salient segment.
+    *(The raw Γ, not a scale-normalised one: Γ · V^(1/3) favoured the finest levels once
+    the dropped couplings were counted.)*"""
     T, H, W = pyramid.shape
     clicks = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int)
     ids = (clicks[:, 2] * H + clicks[:, 1]) * W + clicks[:, 0]  # the clicked voxels, traced up
     scores = []
     for lv in pyramid.levels:
         ids = lv.parent[ids]
-        scores.append(float(np.mean(lv.gamma[ids] * np.cbrt(np.maximum(lv.volume[ids], 0)))))
+        share = np.sum(lv.volume[np.unique(ids)]) / (T * H * W)
+        scores.append(float(np.mean(lv.gamma[ids])) if share <= max_share else np.inf)
     return int(np.argmin(scores)) + 1
 
 

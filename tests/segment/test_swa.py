@@ -1,6 +1,7 @@
 """SWA (paper §3.1): the β rule, interpolation, Galerkin coarse graphs, saliency, labels, and
 silhouettes from a click — on a small space-time volume with a moving bright block."""
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -100,6 +101,46 @@ def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level
     assert np.allclose(np.asarray(parts.features), np.asarray(whole.features))
 
 
+def test_dropped_couplings_stay_in_the_cut(pyramid):
+    # a coarse graph with its weak couplings dropped keeps them per aggregate in `dropped`:
+    # kept + dropped is the exact product's degree, the cut is unchanged, and the next level
+    # carries them up through P
+    pyr, _, _ = pyramid
+    lv = pyr.levels[0]
+    args = (lv.coarsened, lv.P, lv.graph.n_nodes)
+    exact, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
+    sparse, cut_sparse = galerkin(*args, alpha_intensity=0.0, drop=0.5)
+    assert np.count_nonzero(sparse.plain) < np.count_nonzero(exact.plain)
+    assert np.allclose(np.asarray(sparse.degree() + sparse.dropped), np.asarray(exact.degree()))
+    assert np.allclose(np.asarray(cut_sparse), np.asarray(cut))
+    up = pyr.levels[1]
+    P1 = _dense_P(up)
+    carried = P1.T @ np.asarray(sparse.dropped)
+    above, cut_up = galerkin(sparse, up.P, up.graph.n_nodes, alpha_intensity=0.0, drop=0.0)
+    alone = eqx.tree_at(lambda g: g.dropped, sparse, jnp.zeros_like(sparse.dropped))
+    _, cut_alone = galerkin(alone, up.P, up.graph.n_nodes, alpha_intensity=0.0, drop=0.0)
+    assert np.allclose(np.asarray(above.dropped), carried)
+    assert np.allclose(np.asarray(cut_up), np.asarray(cut_alone) + carried)
+
+
+def test_coarse_couplings_are_reweighted_by_each_feature(pyramid):
+    from octojax.segment.coarsen import _contrasts
+
+    pyr, _, _ = pyramid
+    lv = pyr.levels[0]
+    args = (lv.coarsened, lv.P, lv.graph.n_nodes)
+    alphas = np.array([3.0, 5.0])
+    g, _ = galerkin(*args, alpha_intensity=alphas[0], alpha_std=alphas[1])
+    f = np.asarray(g.features)
+    std = np.sqrt(np.maximum(f[:, 1] - f[:, 0] ** 2, 0.0))
+    q = np.stack([f[:, 0], std], axis=1)
+    assert np.allclose(np.asarray(_contrasts(g.features)), q)
+    src, dst = np.asarray(g.src), np.asarray(g.dst)
+    expect = np.asarray(g.plain) * np.exp(-np.abs(q[src] - q[dst]) @ alphas)
+    assert np.allclose(np.asarray(g.weight), expect)
+    assert np.ptp(std[np.asarray(g.valid)]) > 0
+
+
 def test_a_level_too_large_to_index_names_window_and_scale(pyramid, monkeypatch):
     from octojax.segment import coarsen
 
@@ -159,3 +200,32 @@ def test_auto_level_picks_the_moving_block(pyramid):
     level = auto_level(pyr, [[6, 8, 0]])
     sil = silhouettes(pyr, level, [[6, 8, 0]])
     assert (sil & truth).sum() / (sil | truth).sum() > 0.9
+
+
+def test_auto_level_never_takes_the_background(pyramid):
+    # a segment holding more than max_share of the volume is never chosen
+    from octojax.segment import auto_level
+
+    pyr, vol, _ = pyramid
+    click = [[6, 8, 0]]
+    for share in (0.5, 0.1):
+        sil = silhouettes(pyr, auto_level(pyr, click, max_share=share), click)
+        assert sil.mean() <= share
+
+
+def test_dropping_does_not_hang_on_rounding():
+    # on a flat volume every voxel coupling is exactly 1, and many coarse couplings sit
+    # exactly at the drop threshold: a rescale by a few float32 ulps must keep the same ones
+    from octojax.segment import interpolation, select_seeds
+    from octojax.segment.coarsen import bucket, seed_counts
+
+    g = voxel_graph(np.full((3, 16, 20), 0.5, np.float32))
+    seeds = select_seeds(g)
+    nc, capacity = seed_counts(g, seeds)
+    P = interpolation(g, seeds, bucket(capacity, 8))
+    kept = []
+    for factor in (1.0, 1 + 2e-7, 1 - 2e-7, 1 + 6e-7):
+        scaled = eqx.tree_at(lambda x: x.plain, g, g.plain * np.float32(factor))
+        coarse, _ = galerkin(scaled, P, bucket(nc, 1 << 10), drop=0.05)
+        kept.append(np.count_nonzero(np.asarray(coarse.plain)))
+    assert len(set(kept)) == 1
