@@ -295,7 +295,8 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     vol = jax.ops.segment_sum(pv.reshape(-1), rows, n_coarse)
     feats = jax.ops.segment_sum((pv[..., None] * graph.features[:, None, :]).reshape(
         -1, graph.features.shape[1]), rows, n_coarse) / jnp.maximum(vol, _TINY)[:, None]
-    contrast = jnp.abs(_contrasts(feats[lo]) - _contrasts(feats[hi]))
+    q = _contrasts(feats)  # per aggregate, then gathered per pair
+    contrast = jnp.abs(q[lo] - q[hi])
     wr = wc * jnp.exp(-alphas[0] * contrast[:, 0]) * jnp.exp(-alphas[1] * contrast[:, 1])
     strongest = jnp.maximum(jax.ops.segment_max(wr, lo, n_coarse),
                             jax.ops.segment_max(wr, hi, n_coarse))
