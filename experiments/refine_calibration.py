@@ -4,6 +4,7 @@ Run from the repository root::
 
     python experiments/refine_calibration.py [--views 2 3] [--frames 12] [--seed 0]
                                              [--methods reconstruction curves]
+                                             [--markers 6 12] [--calibration-weight 10]
 
 Per scene (``octojax.synth.make_scene``: reach, medium difficulty, 640×480, V cameras): the
 2D backbones are tracked once with the pipeline's defaults (silhouettes: the renderer's; the 2D
@@ -13,7 +14,10 @@ stage does not depend on the cameras). Every camera is then perturbed — focal 
 calibration points), by each ``--methods`` (the 3D curves reconstructed inside the fit, or
 fitted as free points), once with the true arm length as the known length (the tracked backbone
 may be shorter than the arm: that biases the scale) and once keeping the perturbed rig's
-baseline as the scale. Printed: the 3D backbone error
+baseline as the scale. With ``--markers K``: K of the scene's calibration markers (spread
+out; pixels with 0.5 px noise) as a lab's fixed markers in view — fitted alone
+(``refine_calibration``, no prior), and with the backbones (``refine_rig(points_world=…)``,
+no known length: the markers fix the scale). Printed: the 3D backbone error
 (median point distance to the true backbone, mm and % of the arm length) with the true,
 perturbed and refined cameras, and the camera-parameter errors before and after.
 
@@ -35,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from octojax.geometry import Rig, rotation_matrix, rotation_vector
+from octojax.geometry import Rig, refine_calibration, rotation_matrix, rotation_vector
 from octojax.io.config import ViewAnnotation
 from octojax.pipeline import Recording, track
 from octojax.reconstruct import reconstruct
@@ -131,6 +135,23 @@ def camera_errors(rig: Rig, truth: Rig, align) -> dict[str, float]:
             "centre_mm": pos}
 
 
+def calibration_markers(scene, k: int, noise_px: float, seed: int):
+    """k of the scene's calibration markers, spread out (farthest-point order from the first),
+    as fixed markers a lab keeps in view: world points (k, 3) mm, and their pixels (V, k, 2)
+    with Gaussian noise of ``noise_px`` (NaN outside an image)."""
+    world = np.asarray(scene.calibration_object.points_world)
+    pick = [0]
+    d = np.linalg.norm(world - world[0], axis=1)
+    while len(pick) < k:
+        pick.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(world - world[pick[-1]], axis=1))
+    image = np.asarray(scene.calibration_object.points_image)[:, pick].astype(float)
+    image = image + np.random.default_rng(seed).normal(scale=noise_px, size=image.shape)
+    W, H = scene.rig.image_sizes[0]
+    inside = np.all((image >= 0) & (image <= [W - 1, H - 1]), axis=-1)
+    return world[pick], np.where(inside[..., None], image, np.nan)
+
+
 def track_scene(scene):
     """2D backbones (V, T, N, 2) and validity of a synthetic scene, the pipeline's way."""
     notes = [ViewAnnotation(1, np.array([a.click], float), a.proximal_polygon,
@@ -141,7 +162,8 @@ def track_scene(scene):
 
 
 def run(views: int, frames: int, seed: int, methods=("reconstruction",),
-        scales=("known", "baseline"), **fit_options) -> list[tuple]:
+        scales=("known", "baseline"), markers=(), marker_noise=0.5,
+        **fit_options) -> list[tuple]:
     scene = make_scene("reach", "medium", views=views, frames=frames, seed=seed)
     truth = scene.movement.backbone
     length = float(np.median(scene.movement.length))
@@ -159,9 +181,26 @@ def run(views: int, frames: int, seed: int, methods=("reconstruction",),
     fits = [(f"{m}: refined, {lab}", m, known) for m in methods
             for key, lab, known in (("known", "known length", length),
                                     ("baseline", "baseline kept", None)) if key in scales]
-    for label, method, known in fits:
+    for k in markers:
+        world, image = calibration_markers(scene, k, marker_noise, seed + 29)
         t0 = time.perf_counter()
-        fit = refine_rig(bad, curves, valid, known_length=known, method=method, **fit_options)
+        alone = refine_calibration(bad.cameras, image, world, refine_points=False,
+                                   max_steps=fit_options.get("max_steps", 50), throw=False)
+        rig = Rig(alone.cameras, bad.names, bad.image_sizes)
+        took = time.perf_counter() - t0
+        P = np.asarray(reconstruct(rig, curves, valid).points)
+        e, al = backbone_error(P, truth)
+        raw, _ = backbone_error(P, truth, align=False)
+        rows.append((views, f"{k} markers alone (no prior)", e, 100 * e / length, raw,
+                     camera_errors(rig, true_rig, al),
+                     f"{int(alone.num_steps)} steps, {took:.0f} s; marker rms "
+                     f"{float(np.mean(np.asarray(alone.rms))):.2f} px"))
+        fits += [(f"{m}: refined, {k} markers", m, {"points_world": world,
+                                                    "points_image": image}) for m in methods]
+    for label, method, known in fits:
+        extra = known if isinstance(known, dict) else {"known_length": known}
+        t0 = time.perf_counter()
+        fit = refine_rig(bad, curves, valid, method=method, **extra, **fit_options)
         took = time.perf_counter() - t0
         P = np.asarray(reconstruct(fit.rig, curves, valid).points)
         e, al = backbone_error(P, truth)
@@ -169,12 +208,14 @@ def run(views: int, frames: int, seed: int, methods=("reconstruction",),
         note = (f"{int(fit.num_steps)} steps, {took:.0f} s; scale ×{fit.scale:.4f}; curve residual"
                 f" {fit.before['curve_px']:.2f} → {fit.after['curve_px']:.2f} px, ends "
                 f"{fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px")
+        if isinstance(known, dict):
+            note += f"; marker rms {float(np.mean(np.asarray(fit.calibration_rms))):.2f} px"
         rows.append((views, label, e, 100 * e / length, raw,
                      camera_errors(fit.rig, true_rig, al), note))
         if known is not None:
-            ratios.append((method, e / e_true))
-    for method, ratio in ratios:
-        rows.append((views, f"{method}: refined (known length) / true", ratio, None, None, None,
+            ratios.append((label, e / e_true))
+    for label, ratio in ratios:
+        rows.append((views, f"{label} / true", ratio, None, None, None,
                      "target ≤ 1.2: " + ("met" if ratio <= 1.2 else "missed")))
     return rows
 
@@ -188,12 +229,19 @@ def main():
     ap.add_argument("--methods", nargs="+", default=["reconstruction", "curves"],
                     choices=["reconstruction", "curves"], help="refine_rig's method(s)")
     ap.add_argument("--end-weight", type=float, default=3.0, help="refine_rig's end_weight")
-    ap.add_argument("--scales", nargs="+", default=["known", "baseline"],
+    ap.add_argument("--scales", nargs="*", default=["known", "baseline"],
                     choices=["known", "baseline"],
                     help="fit with the known arm length, and/or keeping the baseline")
     ap.add_argument("--max-steps", type=int, default=50, help="refine_rig's max_steps")
+    ap.add_argument("--markers", type=int, nargs="*", default=[],
+                    help="also fit with this many of the calibration object's markers in view"
+                         " (their world points known, pixels with --marker-noise)")
+    ap.add_argument("--marker-noise", type=float, default=0.5, help="marker pixel noise (px)")
+    ap.add_argument("--calibration-weight", type=float, default=10.0,
+                    help="refine_rig's calibration_weight (the markers' weight)")
     args = ap.parse_args()
-    options = {"end_weight": args.end_weight, "max_steps": args.max_steps}
+    options = {"end_weight": args.end_weight, "max_steps": args.max_steps,
+               "calibration_weight": args.calibration_weight}
     print(f"reach, medium, 640×480, {args.frames} frames, seed {args.seed}; perturbation: focal"
           " ±2 %, rotation 1.5°, centre 5 mm, every camera; known length: the true one; "
           f"refine_rig options {options}\n")
@@ -202,7 +250,8 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|---|")
     for V in args.views:
         for views, name, e, pct, raw, cam, note in run(V, args.frames, args.seed, args.methods,
-                                                       args.scales, **options):
+                                                       args.scales, args.markers,
+                                                       args.marker_noise, **options):
             if cam is None:
                 print(f"| {views} | {name} | ×{e:.2f} | | | | | | | {note} |")
                 continue

@@ -255,6 +255,12 @@ def cmd_refine(args) -> int:
                          f"positive number; got {args.length}.")
     if args.max_steps < 1:
         raise InputError(f"--max-steps must be at least 1; got {args.max_steps}.")
+    if (args.points_world is None) != (args.points_image is None):
+        raise InputError("give --points-world and --points-image together (the markers' world"
+                         " points, and their pixels in each camera's image).")
+    if args.points_world is not None and args.length is not None:
+        raise InputError("give --length or calibration points, not both: the points fix the "
+                         "scale.")
     config = load_config(args.config)
     recording = load_recording(config)
     progress = _Progress()
@@ -265,10 +271,14 @@ def cmd_refine(args) -> int:
     result = track(recording, list(config.annotations), masks, params, progress)
     jax.config.update("jax_enable_x64", True)
     rig = read_calibration(config.calibration)
+    markers = {}
+    if args.points_world is not None:
+        markers = _read_markers(args.points_world, args.points_image, len(rig))
     progress("refining the cameras", 0, 1)
     fit = refine_rig(rig, np.asarray(result.points2d, np.float64), result.valid2d,
                      known_length=args.length, params=params.reconstruction,
-                     max_steps=args.max_steps, method=args.method)
+                     max_steps=args.max_steps, method=args.method,
+                     calibration_weight=args.marker_weight, **markers)
     progress("refining the cameras", 1, 1)
     args.out.mkdir(parents=True, exist_ok=True)
     path = write_calibration(fit.rig, args.out / "calibration_refined.toml")
@@ -281,6 +291,9 @@ def cmd_refine(args) -> int:
         for v, name in enumerate(rig.names)}
     report = {"config": str(args.config), "method": args.method, "known_length": args.length,
               "scale": fit.scale,
+              "markers": None if not markers else {
+                  "points": len(markers["points_world"]), "weight": args.marker_weight,
+                  "rms_px": np.asarray(fit.calibration_rms).tolist()},
               "residuals_before_px": fit.before, "residuals_after_px": fit.after,
               "steps": int(fit.num_steps), "solver": str(fit.result), "cameras": changes}
     (args.out / "refine.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -291,7 +304,11 @@ def cmd_refine(args) -> int:
              " ".join(f"{x:+.1f}" for x in c["principal_px"]), f"{c['centre_mm']:.1f}")
             for n, c in changes.items()]
     _print_table(rows, ("camera", "focal change %", "principal change px", "centre moved"))
-    if args.length is None:
+    if markers:
+        print("marker reprojection error (px): " + ", ".join(
+            f"{n} {r:.2f}" for n, r in zip(rig.names, np.asarray(fit.calibration_rms),
+                                       strict=True)))
+    elif args.length is None:
         print("no --length given: the scale is the initial calibration's (camera 0 to 1).")
     print(f"\nwrote {path} and {args.out / 'refine.json'}; to track with it, set "
           f'recording.calibration = "{path.resolve()}" in the config.')
@@ -389,6 +406,25 @@ def cmd_calibrate_checkerboard(args) -> int:
         log.info("stereo RMS %s–%s: %.4f px", res.rig.names[0], res.rig.names[v],
                  res.stereo_rms[v])
     return _write_and_report(res.rig, rows, args)
+
+
+def _read_markers(world_csv, image_csvs, n_cameras: int) -> dict:
+    """Calibration markers for ``refine_rig``: world points (M, 3) from one CSV, pixels
+    (V, M, 2) from one CSV per camera (rows matching; blank or nan where not seen)."""
+    import numpy as np
+
+    from octojax.io.points import read_points_csv
+
+    if len(image_csvs) != n_cameras:
+        raise InputError(f"--points-image: {len(image_csvs)} files for {n_cameras} cameras; "
+                         "give one per camera, in calibration order.")
+    world = read_points_csv(world_csv, 3)
+    image = [read_points_csv(p, 2) for p in image_csvs]
+    for path, x in zip(image_csvs, image, strict=True):
+        if len(x) != len(world):
+            raise InputError(f"{path}: {len(x)} image points but {world_csv} has {len(world)}; "
+                             "rows must correspond (blank or nan where a point is not seen).")
+    return {"points_world": world, "points_image": np.stack(image)}
 
 
 def cmd_calibrate_object(args) -> int:
@@ -513,6 +549,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="reconstruction: the 3D backbones are reconstructed from the current "
                     "cameras inside the fit (default); curves: they are free points fitted with "
                     "the cameras (better with three or more views)")
+    rf.add_argument("--points-world", type=Path, default=None,
+                    help="CSV of markers' known world points (x,y,z; mm), e.g. a calibration "
+                    "object left in view: they join the fit and fix the scale and world frame")
+    rf.add_argument("--points-image", type=Path, nargs="+", default=None,
+                    help="one CSV per camera (calibration order) of the markers' pixels (x,y;"
+                    " rows as in --points-world, blank or nan where not seen)")
+    rf.add_argument("--marker-weight", type=float, default=10.0,
+                    help="weight of a marker's residual against one backbone point's "
+                    "(default 10, refine_rig's: tracked backbones disagree by pixels at "
+                    "their ends)")
     rf.set_defaults(func=cmd_refine)
 
     sg = sub.add_parser("segment", help="SWA silhouettes of a config's videos, and pictures "

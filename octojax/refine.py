@@ -17,8 +17,9 @@ Residuals (pixels), per frame t and view v (:func:`backbone_residuals`):
   every view's own and reprojected: projected minus observed. Weighted by ``end_weight``.
 
 A robust loss (Huber by default) on every residual keeps bad frames (a tip hidden in one view,
-a mismatch) from pulling the cameras. Calibration-object points, when given, add their
-reprojection errors and fix the gauge (the world frame and scale). Without them, camera 0's
+a mismatch) from pulling the cameras. Calibration-object points (markers with known world
+positions), when given, add their reprojection errors (× ``calibration_weight``, with either
+method) and fix the gauge (the world frame and scale). Without them, camera 0's
 pose and camera 1's distance from it are held during the fit, and the scale comes afterwards
 from ``known_length`` (the median arc length of the valid 3D backbones is set to it by scaling
 every camera translation, which leaves the images unchanged). A weak prior on the intrinsics
@@ -164,13 +165,21 @@ class RigRefinement(eqx.Module):
 
 
 class _Fit(eqx.Module):
-    """What both fits of :func:`refine_rig` hold: the 2D backbones, the initial intrinsics
-    (for the prior), the rig's static layout and the loss. A Module, so that the 2D backbones
-    are traced arguments of the jitted fit (a closure would bake them into the program as
-    constants and recompile it on every call)."""
+    """What both fits of :func:`refine_rig` hold: the 2D backbones, the calibration markers,
+    the initial intrinsics (for the prior), the rig's static layout and the loss. A Module,
+    so that the 2D backbones are traced arguments of the jitted fit (a closure would bake them
+    into the program as constants and recompile it on every call).
+
+    Calibration markers: ``calib_world`` (M, 3) known points, ``calib_image`` (V, M, 2) their
+    pixels (0 where ``calib_seen`` (V, M) is False); M = 0 without. Their reprojection errors
+    (pixels, robust, × ``calib_weight``) fix the gauge.
+    """
 
     curves: Float[Array, "V T N 2"]
     valid: Bool[Array, "V T N"]
+    calib_world: Float[Array, "M 3"]
+    calib_image: Float[Array, "V M 2"]
+    calib_seen: Bool[Array, "V M"]
     focal0: Float[Array, "V 2"]
     principal0: Float[Array, "V 2"]
     names: tuple = eqx.field(static=True)
@@ -178,15 +187,25 @@ class _Fit(eqx.Module):
     loss: str = eqx.field(static=True)
     loss_scale: float = eqx.field(static=True)
     end_weight: float = eqx.field(static=True)
+    calib_weight: float = eqx.field(static=True)
     prior: tuple[float, float] | None = eqx.field(static=True)
+
+    def calibration(self, cams):
+        """(V, M, 2) the markers' reprojection errors (pixels; 0 where not seen)."""
+        r = jax.vmap(lambda c: c.project(self.calib_world))(cams) - self.calib_image
+        return jnp.where(self.calib_seen[..., None], r, 0.0)
 
     def weighted(self, cams, curve, ends, **more) -> dict:
         """Curve and end residuals under the robust loss (ends × ``end_weight``), any
-        ``more`` terms, and the Gaussian prior on the intrinsics (none when ``prior`` is
-        None)."""
+        ``more`` terms, the markers' (× ``calib_weight``), and the Gaussian prior on the
+        intrinsics (none when ``prior`` is None)."""
         w = robust_weights(curve**2, self.loss, self.loss_scale)
         we = robust_weights(jnp.sum(ends**2, -1, keepdims=True), self.loss, self.loss_scale)
         out = {"curve": curve * w, "ends": self.end_weight * ends * we, **more}
+        if self.calib_world.shape[0]:
+            r = self.calibration(cams)
+            out["calibration"] = self.calib_weight * r * robust_weights(
+                jnp.sum(r * r, -1, keepdims=True), self.loss, self.loss_scale)
         if self.prior is not None:
             sf, sp = self.prior
             out["prior"] = ((cams.focal - self.focal0) / (sf * self.focal0),
@@ -249,6 +268,7 @@ def refine_rig(
     known_length: float | None = None,
     refine_intrinsics: bool = True,
     end_weight: float = 3.0,
+    calibration_weight: float = 10.0,
     intrinsics_prior: tuple[float, float] | None = (0.02, 2.0),
     loss: Loss = "huber",
     loss_scale: float = 2.0,
@@ -272,6 +292,12 @@ def refine_rig(
         sets the scale. Without either, the scale of the initial rig's baseline is kept.
     refine_intrinsics : refine focal lengths and principal points too (poses always).
     end_weight : weight of the base and tip residuals relative to one curve point's.
+    calibration_weight : weight of each calibration point's residual relative to one curve
+        point's: about the ratio of a backbone point's pixel error to a marker's. Tracked
+        backbones disagree by pixels at their ends, so markers measured to half a pixel weigh
+        more: on the synthetic 3-view scene (seed 0, 12 frames, 6 markers, ``method="curves"``)
+        weight 1 left the markers 4 px off and ×2.3 the true rig's 3D error; 10 and 30 both
+        gave ×1.11 (README). Exact curves with 0.3 px markers want about 1 (the tests).
     intrinsics_prior : (relative std of the focal lengths, std of the principal point in
         pixels) of a Gaussian prior around the initial values; None: no prior. The default
         (2 %, 2 px) is a typical checkerboard calibration's uncertainty; make it match yours.
@@ -305,16 +331,29 @@ def refine_rig(
                          "backbones and that the rig's cameras are in the right order.")
     if method not in ("reconstruction", "curves"):
         raise InputError(f"`method` must be 'reconstruction' or 'curves'; got {method!r}.")
-    if method == "curves" and with_points:
-        raise InputError("method='curves' refines the 3D curves as free points; it does not "
-                         "take calibration points yet: use method='reconstruction'.")
+    if with_points and (np.ndim(points_world) != 2 or np.shape(points_world)[1] != 3
+                        or np.shape(points_image) != (len(rig), np.shape(points_world)[0], 2)
+                        or not np.all(np.isfinite(points_world))):
+        raise InputError(f"calibration points: `points_world` must be (M, 3), finite, and "
+                         f"`points_image` (V={len(rig)}, M, 2), NaN where not seen; got "
+                         f"{np.shape(points_world)} and {np.shape(points_image)}.")
     if n_curve_points < 3:
         raise InputError(f"`n_curve_points` must be at least 3; got {n_curve_points}.")
     cams0 = rig.cameras
     prior = intrinsics_prior if refine_intrinsics else None
-    common = dict(curves=curves, valid=valid, focal0=cams0.focal, principal0=cams0.principal,
+    dtype = curves.dtype
+    world, image = ((np.zeros((0, 3)), np.zeros((len(rig), 0, 2))) if not with_points else
+                    (np.asarray(points_world, float), np.asarray(points_image, float)))
+    seen = np.all(np.isfinite(image), axis=-1)
+    common = dict(curves=curves, valid=valid, calib_world=jnp.asarray(world, dtype),
+                  calib_image=jnp.asarray(np.where(seen[..., None], image, 0.0), dtype),
+                  calib_seen=jnp.asarray(seen), focal0=cams0.focal, principal0=cams0.principal,
                   names=rig.names, image_sizes=rig.image_sizes, loss=loss,
-                  loss_scale=loss_scale, end_weight=end_weight, prior=prior)
+                  loss_scale=loss_scale, end_weight=end_weight,
+                  calib_weight=float(calibration_weight), prior=prior)
+    # the markers are terms of `extra` (fixed points, not refine_calibration's own), so that
+    # both methods weigh them alike; with them the gauge is free
+    points_world = points_image = None
     if method == "curves":
         X0 = _initial_curves(reconstruct(rig, curves, valid, params).points, n_curve_points)
         extra = _CurveFit(**common, frame_ok=before.frame_ok, spacing_weight=spacing_weight)
@@ -323,11 +362,9 @@ def refine_rig(
     else:
         extra = _BackboneFit(**common, params=traced_floats(params))
     ba = refine_calibration(
-        cams0, points_image, points_world,
-        refine_points=method == "curves" or not with_points,
-        refine_intrinsics=refine_intrinsics, loss=loss, loss_scale=loss_scale,
-        extra_residuals=extra, max_steps=max_steps, throw=throw,
-        jacobian_scaling=method == "curves")
+        cams0, points_image, points_world, refine_intrinsics=refine_intrinsics, loss=loss,
+        loss_scale=loss_scale, extra_residuals=extra, max_steps=max_steps, throw=throw,
+        jacobian_scaling=method == "curves", hold_gauge=not with_points)
     refined = Rig(ba.cameras, rig.names, rig.image_sizes)
     scale = 1.0
     if known_length is not None:
@@ -342,5 +379,7 @@ def refine_rig(
     curves3d = None
     if method == "curves":  # scaling the translations scales the world about its origin
         curves3d = ba.points_world.reshape(curves.shape[1], n_curve_points, 3) * scale
-    return RigRefinement(refined, scale, before.rms(), after.rms(), ba.rms, ba.num_steps,
+    r = extra.calibration(ba.cameras)
+    calibration_rms = jnp.sqrt(jnp.sum(r * r, axis=(1, 2)) / jnp.maximum(seen.sum(1), 1))
+    return RigRefinement(refined, scale, before.rms(), after.rms(), calibration_rms, ba.num_steps,
                          ba.result, curves3d=curves3d)

@@ -150,19 +150,29 @@ def test_an_empty_silhouette_is_flagged_and_the_run_goes_on(demo, tmp_path):
 
 def test_refine_command_writes_a_calibration_and_a_report(demo, tmp_path, capsys):
     """`octojax refine CONFIG --out DIR`: tracks the config (as `octojax track` does), refines
-    its cameras, writes a calibration the configs read and refine.json; a wrong --length is
-    refused before any work."""
+    its cameras with the calibration object's markers (the scene's CSVs), writes a calibration
+    the configs read and refine.json; a wrong --length, or a length with markers, is refused
+    before any work."""
     from octojax.io import read_calibration
 
     cfg, out = demo / "scene" / "config.toml", tmp_path / "refined"
+    obj = demo / "scene" / "calibration_object"
+    markers = ["--points-world", str(obj / "points_world.csv"), "--points-image",
+               str(obj / "points_cam0.csv"), str(obj / "points_cam1.csv")]
     assert main(["refine", str(cfg), "--out", str(out), "--length", "-3"]) == 2
     assert "--length must be" in capsys.readouterr().err and not out.exists()
-    assert main(["refine", str(cfg), "--out", str(out), "--length", "150", "--method", "curves",
+    assert main(["refine", str(cfg), "--out", str(out), "--length", "150", *markers]) == 2
+    assert "not both" in capsys.readouterr().err and not out.exists()
+    assert main(["refine", str(cfg), "--out", str(out), "--method", "curves", *markers,
                  "--max-steps", "2"]) == 0
     printed = capsys.readouterr().out
     assert "backbone residuals: curve" in printed and "calibration_refined.toml" in printed
+    assert "marker reprojection error (px): cam0" in printed
     report = json.loads((out / "refine.json").read_text())
-    assert report["method"] == "curves" and report["known_length"] == 150.0
+    assert report["method"] == "curves" and report["known_length"] is None
+    assert report["markers"]["points"] == 54 and len(report["markers"]["rms_px"]) == 2
+    # exact markers of the true cameras: the fit keeps them on their pixels
+    assert max(report["markers"]["rms_px"]) < 0.5, report["markers"]
     assert 1 <= report["steps"] <= 2 and set(report["cameras"]) == {"cam0", "cam1"}
     for key in ("curve_px", "ends_px"):
         assert np.isfinite(report["residuals_before_px"][key])

@@ -10,7 +10,7 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from octojax.errors import InputError
-from octojax.geometry import Rig
+from octojax.geometry import Rig, refine_calibration
 from octojax.metrics import curve_distances
 from octojax.reconstruct import ReconstructionParams, reconstruct
 from octojax.refine import backbone_residuals, refine_rig
@@ -142,6 +142,42 @@ def test_free_curves_recover_three_cameras():
             assert np.median(gap) < 0.5, (v, t, gap)
 
 
+def test_free_curves_with_markers_recover_the_world_frame():
+    """method="curves" with eight calibration markers in view (known world points, pixels with
+    0.3 px noise): the markers fix the gauge, so the recording is reconstructed in the true
+    world frame (camera 0 included, which the fit without markers holds where it was), within
+    50 % of the true rig's error there, and closer than the markers alone place it."""
+    m, rig, x, valid = _scene(views=3, frames=4)
+    bad = _perturbed(rig, focal=0.02, degrees=1.5, mm=5.0)
+    pts = m.backbone.reshape(-1, 3)
+    lo, hi = pts.min(0) - 15, pts.max(0) + 15
+    rng = np.random.default_rng(5)
+    world = lo + rng.uniform(size=(8, 3)) * (hi - lo)
+    image = np.moveaxis(np.asarray(rig.project(jnp.asarray(world))), 1, 0)  # (V, 8, 2)
+    image = image + rng.normal(scale=0.3, size=image.shape)
+    image[1, 0] = np.nan  # a marker view 1 does not see
+    # exact curves are as precise as the markers: weigh them alike (the default, 10, is for
+    # tracked backbones, pixels off at the ends; with it here: 0.49 mm, ×1.7 the true rig's)
+    fit = refine_rig(bad, x, valid, points_world=world, points_image=image, params=PARAMS,
+                     method="curves", max_steps=20, calibration_weight=1.0)
+    assert fit.scale == 1.0
+    assert np.all(np.asarray(fit.calibration_rms) < 0.6), fit.calibration_rms
+    alone = refine_calibration(bad.cameras, image, world, refine_points=False, throw=False)
+    truth = np.stack([np.asarray(resample_by_arc_length(jnp.asarray(b), PARAMS.n_points))
+                      for b in m.backbone])
+
+    def world_error(r):  # median distance to the truth, no alignment (mm)
+        P = np.asarray(reconstruct(r, x, valid, PARAMS).points)
+        return float(np.median(np.linalg.norm(P - truth, axis=-1)))
+
+    errors = [world_error(r) for r in (fit.rig, rig, bad,
+                                       Rig(alone.cameras, rig.names, rig.image_sizes))]
+    assert errors[0] <= 1.5 * errors[1] and errors[0] < 0.1 * errors[2], errors
+    assert errors[0] < errors[3], errors  # the backbones add to what the markers tell
+    shapes = [_shape_error(r, m, x, valid) for r in (fit.rig, rig)]
+    assert shapes[0] <= 1.2 * shapes[1], shapes
+
+
 def test_mistakes_are_named():
     _, rig, x, valid = _scene(views=2, frames=4)
     with pytest.raises(InputError, match="curves"):
@@ -153,5 +189,8 @@ def test_mistakes_are_named():
                    points_image=np.zeros((2, 6, 2)))
     with pytest.raises(InputError, match="method"):
         refine_rig(rig, x, valid, method="free")
+    with pytest.raises(InputError, match="points_image"):
+        refine_rig(rig, x, valid, method="curves", points_world=np.zeros((6, 3)),
+                   points_image=np.zeros((3, 6, 2)))
     with pytest.raises(InputError, match="n_curve_points"):
         refine_rig(rig, x, valid, method="curves", n_curve_points=2)

@@ -199,6 +199,7 @@ def refine_calibration(
     atol: float = 1e-9,
     throw: bool = True,
     jacobian_scaling: bool = False,
+    hold_gauge: bool = True,
 ) -> BundleAdjustment:
     """Bundle adjustment: refine V cameras (and the 3D points) to fit 2D observations.
 
@@ -218,8 +219,8 @@ def refine_calibration(
         Which observations exist. Default: the finite entries of ``points_image``.
     refine_points : bool
         True: points are free; the gauge is fixed by holding camera 0's pose and the
-        distance between cameras 0 and 1 (the scale). False: points are known and fix the
-        gauge themselves.
+        distance between cameras 0 and 1 (the scale), unless ``hold_gauge`` is False.
+        False: points are known and fix the gauge themselves.
     refine_intrinsics : bool
         Refine focal lengths and principal points (skew stays fixed).
     distortion : "none" | "radial" | "radial3" | "full"
@@ -236,6 +237,10 @@ def refine_calibration(
         Rescale every parameter by its column norm of the initial Jacobian (Marquardt's
         scaling, fixed at the start; one more Jacobian in the compiled fit). Much faster
         convergence when free points and cameras meet (``refine_rig(method="curves")``).
+    hold_gauge : bool
+        With free points, hold camera 0's pose and the 0–1 distance (the gauge). False when
+        ``extra_residuals`` fix the gauge themselves (known calibration points inside them,
+        as ``refine_rig(method="curves")`` puts them).
     """
     V = np.shape(cameras.focal)[0] if np.ndim(cameras.focal) == 2 else 0
     if (points_image is None) != (points_world is None):
@@ -258,7 +263,7 @@ def refine_calibration(
             f"`points_image` has {np.shape(points_image)[1]} points per view but `points_world`"
             f" has {M}."
         )
-    if refine_points and V < 2:
+    if refine_points and hold_gauge and V < 2:
         raise InputError("refine_points=True needs at least 2 cameras to fix the gauge.")
     check_finite("points_world", points_world)
     _distortion_mask(distortion)
@@ -270,13 +275,14 @@ def refine_calibration(
     return _bundle_adjust(
         cameras, jnp.where(vis[..., None], x, 0.0), jnp.asarray(points_world), vis,
         refine_points, refine_intrinsics, distortion, loss, loss_scale, extra_residuals,
-        max_steps, rtol, atol, throw, jacobian_scaling,
+        max_steps, rtol, atol, throw, jacobian_scaling, hold_gauge,
     )
 
 
 @eqx.filter_jit
 def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distortion, loss,
-                   loss_scale, extra_residuals, max_steps, rtol, atol, throw, jacobian_scaling):
+                   loss_scale, extra_residuals, max_steps, rtol, atol, throw, jacobian_scaling,
+                   hold_gauge):
     mask = _distortion_mask(distortion)
     scene = jnp.mean(jnp.linalg.norm(cams0.translation, axis=-1))
     if X0.shape[0]:
@@ -295,6 +301,8 @@ def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distorti
         cams = jax.vmap(lambda c, d: _apply(c, d, scales, mask))(cams0, y["cameras"])
         if not refine_points:
             return cams, X0
+        if not hold_gauge:
+            return cams, X0 + y["points"] * scene
         # Gauge: camera 0's pose is held; camera 1 keeps its distance from camera 0.
         keep0 = jnp.arange(cams.rotation.shape[0])[:, None] == 0
         rot = jnp.where(keep0, cams0.rotation, cams.rotation)
