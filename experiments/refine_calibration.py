@@ -41,6 +41,7 @@ import numpy as np
 
 from octojax.geometry import Rig, refine_calibration, rotation_matrix, rotation_vector
 from octojax.io.config import ViewAnnotation
+from octojax.metrics import nearest_on_polyline
 from octojax.pipeline import Recording, track
 from octojax.reconstruct import reconstruct
 from octojax.refine import refine_rig
@@ -81,16 +82,6 @@ def _kabsch(A, B):
     return R, mb - R @ ma
 
 
-def _nearest_on(points, polyline):
-    a, b = polyline[:-1], polyline[1:]
-    ab = b - a
-    t = np.clip(np.einsum("pnk,nk->pn", points[:, None] - a[None], ab) /
-                np.maximum(np.sum(ab * ab, -1), 1e-12), 0, 1)
-    q = a[None] + t[..., None] * ab[None]
-    k = np.argmin(np.sum((q - points[:, None]) ** 2, -1), axis=1)
-    return q[np.arange(len(points)), k]
-
-
 def backbone_error(points, truth, align=True):
     """Median distance (mm) of valid reconstructed points (T, N, 3) to the true backbones
     (T, n, 3), after a rigid alignment of the whole recording, and the alignment (R, t).
@@ -105,7 +96,8 @@ def backbone_error(points, truth, align=True):
     R, tr, best = np.eye(3), np.zeros(3), None
     for k in range(31 if align else 1):
         A = np.concatenate([points[t][ok[t]] @ R.T + tr for t in frames])
-        B = np.concatenate([_nearest_on(points[t][ok[t]] @ R.T + tr, truth[t]) for t in frames])
+        B = np.concatenate([nearest_on_polyline(points[t][ok[t]] @ R.T + tr, truth[t])
+                            for t in frames])
         d = np.linalg.norm(A - B, axis=1)  # this alignment's distances to the truth
         if best is None or np.median(d) < best[0]:
             best = (float(np.median(d)), R, tr)

@@ -10,8 +10,8 @@ import skimage.graph
 
 
 def _project_onto_polyline(points, polyline):
-    """For points (n, D): distance to a polyline (m, D) and the arc length of the nearest
-    point on it. Returns (distance (n,), arc (n,))."""
+    """For points (n, D): distance to a polyline (m, D), the arc length of the nearest point
+    on it, and that point. Returns (distance (n,), arc (n,), nearest (n, D))."""
     a = polyline[:-1]
     ab = polyline[1:] - a
     ab2 = np.maximum(np.sum(ab * ab, -1), 1e-300)
@@ -21,7 +21,13 @@ def _project_onto_polyline(points, polyline):
     k = np.argmin(d, axis=1)
     s = np.concatenate([[0.0], np.cumsum(np.sqrt(ab2))])
     rows = np.arange(len(points))
-    return d[rows, k], s[k] + t[rows, k] * np.sqrt(ab2[k])
+    tk = t[rows, k]
+    return d[rows, k], s[k] + tk * np.sqrt(ab2[k]), a[k] + tk[:, None] * ab[k]
+
+
+def nearest_on_polyline(points, polyline) -> np.ndarray:
+    """The nearest point (n, D) on a polyline (m, D) to each of points (n, D)."""
+    return _project_onto_polyline(np.asarray(points, float), np.asarray(polyline, float))[2]
 
 
 def curve_distances(curve, truth) -> np.ndarray:
@@ -43,7 +49,7 @@ def curve_errors(curve, truth) -> dict[str, float]:
     if not np.all(np.isfinite(curve)):
         keys = ("median", "p95", "max", "base", "tip", "coverage")
         return {k: float("nan") for k in keys} | {"ordered": False}
-    d, s = _project_onto_polyline(curve, truth)
+    d, s, _ = _project_onto_polyline(curve, truth)
     length = float(np.sum(np.linalg.norm(np.diff(truth, axis=0), axis=-1)))
     return {
         "median": float(np.median(d)),

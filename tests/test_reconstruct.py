@@ -9,7 +9,7 @@ import pytest
 
 from octojax.errors import InputError
 from octojax.geometry import fundamental_from_projections, match_curves
-from octojax.metrics import curve_distances, curve_errors
+from octojax.metrics import curve_distances, curve_errors, nearest_on_polyline
 from octojax.reconstruct import FLAGS, ReconstructionParams, reconstruct
 from octojax.synth import make_movement, make_rig
 
@@ -146,3 +146,14 @@ def test_bad_inputs():
         reconstruct(rig, x, valid[:, :1])
     with pytest.raises(InputError, match="n_points"):
         ReconstructionParams(n_points=1)
+
+
+def test_nearest_points_on_a_polyline():
+    """The metrics' closest points: on an L-shaped polyline, a point beside each leg lands at
+    its foot, one beyond the end at the end, one inside the corner on the nearer leg."""
+    L = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0]])
+    pts = np.array([[3.0, 2.0], [12.0, 4.0], [-1.0, -1.0], [9.0, 0.5]])
+    near = nearest_on_polyline(pts, L)
+    np.testing.assert_allclose(near, [[3, 0], [10, 4], [0, 0], [9, 0]], atol=1e-12)
+    np.testing.assert_allclose(curve_distances(pts, L), np.linalg.norm(pts - near, axis=1))
+

@@ -241,11 +241,11 @@ def _insert(table: _Table, a, b, v, active, n_rows):
 
 @functools.partial(jax.jit, static_argnames=("n_coarse", "chunk", "size"))
 def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int, chunk: int,
-                    size: int, alphas, drop):
+                    size: int):
     """Every term of Pᵀ W P, ``chunk`` terms at a time (``n_chunks · chunk`` at least
     :func:`count_terms`): the diagonal summed per aggregate, the off-diagonal per
-    undirected pair (K < L) in a hash table of ``size`` slots; then volumes, features, cut,
-    re-weighted couplings, which pairs stay, and whether the table held every pair."""
+    undirected pair (K < L) in a hash table of ``size`` slots. Returns the table's keys
+    (−1: empty) and sums, the diagonal, and whether the table held every pair."""
     i, j, w, count, nnz = _fine_pairs(graph, P)
     # the pairs with terms, first: one chunk's terms then lie within chunk + 1 consecutive
     # pairs (padded with empty ones past the end, to slice them)
@@ -286,15 +286,39 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
                    jnp.zeros((size,), w.dtype))
     table, diag, placed = lax.fori_loop(
         0, n_chunks, one_chunk, (table, jnp.zeros((n_coarse,), w.dtype), jnp.array(True)))
-    used = table.lo >= 0
-    lo, hi = jnp.maximum(table.lo, 0), jnp.maximum(table.hi, 0)
-    wc = jnp.where(used, table.weight, 0.0)
+    return (table.lo, table.hi, table.weight, diag), placed
+
+
+@functools.partial(jax.jit, static_argnames=("n_coarse", "n_used"))
+def _coarse_pairs(graph: Graph, P: Interpolation, table_lo, table_hi, table_weight, diag,
+                  n_coarse: int, n_used: int, alphas, drop):
+    """From the filled table of :func:`_galerkin_table`: its used slots gathered, in order,
+    into ``n_used`` entries (at least the used count; a table is at most about half full, so
+    every array below is smaller than the table), then volumes, features, cut, re-weighted
+    couplings and which pairs stay. Sums match the table's to the bit: the order is kept,
+    and the empty slots only added zeros."""
+    taken = table_lo >= 0
+    pos = jnp.where(taken, jnp.cumsum(taken) - 1, n_used)
+    lo, hi, wc = (jnp.zeros((n_used + 1,), x.dtype).at[pos].set(x, mode="drop")[:n_used]
+                  for x in (jnp.maximum(table_lo, 0), jnp.maximum(table_hi, 0),
+                            jnp.where(taken, table_weight, 0.0)))
+    used = jnp.arange(n_used) < jnp.sum(taken)
     cut = jax.ops.segment_sum(wc, lo, n_coarse) + jax.ops.segment_sum(wc, hi, n_coarse)
     pv = P.vals * graph.volume[:, None]  # (N, m) P_iK V_i
     rows = P.cols.reshape(-1)
     vol = jax.ops.segment_sum(pv.reshape(-1), rows, n_coarse)
-    feats = jax.ops.segment_sum((pv[..., None] * graph.features[:, None, :]).reshape(
-        -1, graph.features.shape[1]), rows, n_coarse) / jnp.maximum(vol, _TINY)[:, None]
+    # one feature at a time: an (N·m,) product per feature, not (N·m, F); the sums' order is
+    # the (N·m, F) form's (summing P's columns in turn instead moved ulps that made level 2's
+    # seed rounds 3× slower on a 20×480×640 video)
+    def add_feature(k, acc):
+        x = lax.dynamic_index_in_dim(graph.features, k, axis=1, keepdims=False)
+        return lax.dynamic_update_index_in_dim(
+            acc, jax.ops.segment_sum((pv * x[:, None]).reshape(-1), rows, n_coarse), k, 1)
+
+    F = graph.features.shape[1]
+    feats = lax.fori_loop(0, F, add_feature, jnp.zeros((n_coarse, F), pv.dtype)) / \
+        jnp.maximum(vol, _TINY)[:, None]
+    below = jax.ops.segment_sum((P.vals * graph.dropped[:, None]).reshape(-1), rows, n_coarse)
     q = _contrasts(feats)  # per aggregate, then gathered per pair
     contrast = jnp.abs(q[lo] - q[hi])
     wr = wc * jnp.exp(-alphas[0] * contrast[:, 0]) * jnp.exp(-alphas[1] * contrast[:, 1])
@@ -304,11 +328,10 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     # threshold, and which side a rounding error put them on changed the whole pyramid
     keep = used & (wr > 0) & (wr >= (drop * _TIES) * jnp.minimum(strongest[lo], strongest[hi]))
     # couplings dropped here or below stay in the cut of the aggregates at their ends
-    below = jax.ops.segment_sum((P.vals * graph.dropped[:, None]).reshape(-1), rows, n_coarse)
     lost = jnp.where(used & ~keep, wc, 0.0)
     dropped = below + jax.ops.segment_sum(lost, lo, n_coarse) + jax.ops.segment_sum(
         lost, hi, n_coarse)
-    return (lo, hi, wr, wc, keep, diag, vol, feats, dropped, cut + below), placed
+    return lo, hi, wr, wc, keep, diag, vol, feats, dropped, cut + below
 
 
 def _contrasts(feats):
@@ -335,7 +358,7 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
              drop: float = 0.0, alpha_std: float = 0.0, chunk: int = 1 << 21,
              table: int | None = None) -> tuple[Graph, Float[Array, " Nc"]]:
     """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut (host
-    function; three jitted steps).
+    function; four jitted steps).
 
     Couplings ``W_c = Pᵀ W P`` of the plain couplings, summed term by term (``w_ij P_iK
     P_jL``, each undirected edge once) *(no sort: the terms are coalesced in a hash table
@@ -371,14 +394,16 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     size = bucket(min(n_terms, 2 * n_fine) + n_coarse, 1 << 12, fine=True) \
         if table is None else table
     while True:
-        (*pairs, cut), placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size,
-                                                alphas, drop)
+        filled, placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size)
         if bool(placed):
             break
         if size > 4 * n_terms:  # at most a quarter full, yet not placed: cannot happen
             raise RuntimeError(f"Galerkin hash table of {size} slots could not hold the "
                                f"pairs of {n_terms} terms; please report this.")
         size *= 2
+    n_used = bucket(int(jnp.sum(filled[0] >= 0)), 1 << 13, fine=True)
+    *pairs, cut = _coarse_pairs(graph, P, *filled, n_coarse, n_used, alphas, drop)
+    del filled
     n_pairs = bucket(int(jnp.sum(pairs[4])), 1 << 13, fine=True)
     return _compact(*pairs, P.n_coarse, n_pairs), cut
 
@@ -395,19 +420,19 @@ def bucket(n: int, least: int = 8, fine: bool = False) -> int:
 
 
 @jax.jit
-def saliency(graph: Graph, cut=None) -> Float[Array, " N"]:
+def saliency(graph: Graph, cut: Float[Array, " N"]) -> Float[Array, " N"]:
     """Γ per aggregate (§3.1): cut / internal coupling, ``Σ_{L≠K} W_KL / (0.5 W_KK)``, from
-    a level ≥ 1 (``cut``: from :func:`galerkin`, before re-weighting; default: the graph's
-    degree). Equals ``uᵀ W (1 − u) / (0.5 uᵀ W u)`` on the
-    finest graph with u the aggregate's memberships (``uᵀ L u`` when they are 0/1). Low Γ =
-    salient. Padding nodes and aggregates without internal coupling get +inf."""
-    cut = graph.degree() if cut is None else cut
+    a level ≥ 1 (``cut``: from :func:`galerkin`, of the plain couplings before re-weighting,
+    the dropped ones included; the graph's own edges lack those). Equals
+    ``uᵀ W (1 − u) / (0.5 uᵀ W u)`` on the finest graph with u the aggregate's memberships
+    (``uᵀ L u`` when they are 0/1). Low Γ = salient. Padding nodes and aggregates without
+    internal coupling get +inf."""
     ok = graph.valid & (graph.internal > _TINY)
     return jnp.where(ok, cut / jnp.where(ok, 0.5 * graph.internal, 1.0), jnp.inf)
 
 
 @jax.jit
-def normalized_saliency(graph: Graph, cut=None) -> Float[Array, " N"]:
+def normalized_saliency(graph: Graph, cut: Float[Array, " N"]) -> Float[Array, " N"]:
     """Γ · V^(1/3): for a compact space-time blob the cut grows as V^(2/3) and the internal
     coupling as V, so this compares aggregates of different sizes and levels."""
     return saliency(graph, cut) * jnp.cbrt(jnp.maximum(graph.volume, 0.0))

@@ -101,7 +101,10 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         nc, capacity = seed_counts(g, seeds)
         if nc <= 1 or nc > params.min_shrink * n:
             break
-        P = interpolation(g, seeds, bucket(capacity, 8), params.sparsify)
+        # P's row capacity in fine buckets (≤ 25 % padding; 12, not 16, at levels 2–3 of a
+        # 20×480×640 video). The node counts stay powers of two: the seed rule's tie-break
+        # depends on the padded count, so finer padding would change every pyramid.
+        P = interpolation(g, seeds, bucket(capacity, 8, fine=True), params.sparsify)
         coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop,
                                params.alpha_std if s >= params.std_from else 0.0)
         cols, vals = np.asarray(P.cols), np.asarray(P.vals)
