@@ -337,6 +337,9 @@ def refine_rig(
         raise InputError(f"calibration points: `points_world` must be (M, 3), finite, and "
                          f"`points_image` (V={len(rig)}, M, 2), NaN where not seen; got "
                          f"{np.shape(points_world)} and {np.shape(points_image)}.")
+    if not (np.isfinite(calibration_weight) and calibration_weight > 0):
+        raise InputError(f"`calibration_weight` must be a positive number; got "
+                         f"{calibration_weight}.")
     if n_curve_points < 3:
         raise InputError(f"`n_curve_points` must be at least 3; got {n_curve_points}.")
     cams0 = rig.cameras

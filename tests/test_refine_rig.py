@@ -192,5 +192,7 @@ def test_mistakes_are_named():
     with pytest.raises(InputError, match="points_image"):
         refine_rig(rig, x, valid, method="curves", points_world=np.zeros((6, 3)),
                    points_image=np.zeros((3, 6, 2)))
+    with pytest.raises(InputError, match="calibration_weight"):
+        refine_rig(rig, x, valid, calibration_weight=-1.0)
     with pytest.raises(InputError, match="n_curve_points"):
         refine_rig(rig, x, valid, method="curves", n_curve_points=2)
