@@ -4,7 +4,8 @@ SWA and OpenCV's MOG2 background subtraction, and cost against volume size.
 Run from the repository root::
 
     python experiments/bench_segment.py accuracy [--frames 20] [--scale 0.5] [--seed 0]
-    python experiments/bench_segment.py cost [--sizes 20x240x320 20x480x640]
+    python experiments/bench_segment.py cost [--sizes 20x240x320 20x480x640 100x480x640]
+    python experiments/bench_segment.py worm [--frames 500] [--window 20]
 
 ``accuracy``: synthetic scenes (reach movement, 2 views × F frames × 640×480, each
 difficulty) and the first F frames of ../shared/data/worm_wormtracer (truth: the hand-made
@@ -21,9 +22,18 @@ masks, largest component). Methods, same frames:
 
 Printed: mean IoU with the true masks over all frames and views, and seconds per view.
 
-``cost``: each size (T, H, W) of the reach scene's view 0, segmented at scale 1 in one
-window, in a fresh process: wall seconds (compile included, then warm), peak resident memory,
-µs per voxel.
+``worm``: the first ``--frames`` frames of ../shared/data/worm_wormtracer (all 500 by
+default) segmented as one user would: one click (frame 0, the mask's most interior pixel),
+level "auto", scale 1, windows of ``--window`` frames overlapping by 4, the labels carried
+from window to window. Printed: mean and median IoU with the masks (largest component), the
+mean per 50 frames, the missed (false negative) and extra (false positive) area as shares
+of the true area, and the seconds.
+
+``cost``: each size (T, H, W) of the reach scene's view 0, segmented at scale 1 in a fresh
+process: wall seconds (compile included, then warm), peak resident memory, µs per voxel.
+Up to ``--window`` frames (default 20, :class:`SegmentationParams`' own) make one window;
+longer videos are segmented in windows of that many frames overlapping by 4, as
+:func:`segment_video` does by default, so memory stays that of one window.
 """
 
 from __future__ import annotations
@@ -134,11 +144,31 @@ def accuracy(args):
         print(f"{name} | " + " | ".join(cells), flush=True)
 
 
-def _cost_one(T, H, W):
+def worm(args):
+    if not WORM.is_dir():
+        sys.exit(f"{WORM} is missing: the worm benchmark needs ../shared beside the checkout.")
+    (video, truth, clicks), = _worm(args.frames)
+    t0 = time.perf_counter()
+    masks = segment_video(video, clicks[:1], "auto",
+                          SegmentationParams(scale=1.0, window=args.window, overlap=4)).masks
+    took = time.perf_counter() - t0
+    iou = np.array([_iou(m, t) for m, t in zip(masks, truth, strict=True)])
+    area = truth.sum()
+    print(f"\nworm_wormtracer, frames 0–{args.frames - 1}, one click at frame 0, windows of "
+          f"{args.window} frames (overlap 4), level auto, scale 1: {took:.0f} s")
+    print(f"mean IoU {iou.mean():.3f} (target ≥ 0.85); median {np.median(iou):.3f}; lowest "
+          f"{iou.min():.3f}; missed area {(~masks & truth).sum() / area:.3f}, extra area "
+          f"{(masks & ~truth).sum() / area:.3f} of the true area")
+    print("mean IoU per 50 frames: " + " ".join(f"{iou[a:a + 50].mean():.2f}"
+                                               for a in range(0, len(iou), 50)))
+
+
+def _cost_one(T, H, W, window):
     """In this process: segment a (T, H, W) volume twice; print JSON."""
     sc = make_scene("reach", "medium", frames=T, size=(W, H), seed=0)
     click = [np.r_[sc.backbone2d[0, 0, sc.backbone2d.shape[2] // 2], 0]]
-    params = SegmentationParams(scale=1.0, window=0, swa=SWAParams())
+    params = SegmentationParams(scale=1.0, window=0 if T <= window else window,
+                                swa=SWAParams())
     times = []
     for _ in range(2):
         t0 = time.perf_counter()
@@ -149,33 +179,39 @@ def _cost_one(T, H, W):
 
 
 def cost(args):
-    print("\nSWA pyramid + silhouette, one window, scale 1 (medium scene, view 0)")
-    print("T×H×W | voxels | cold s | warm s | warm µs/voxel | peak GiB")
+    print("\nSWA pyramid + silhouette, scale 1 (medium scene, view 0)")
+    print("T×H×W | windows | voxels | cold s | warm s | warm µs/voxel | peak GiB")
     for size in args.sizes:
         T, H, W = (int(v) for v in size.split("x"))
-        run = subprocess.run([sys.executable, __file__, "_cost_one", size],
+        run = subprocess.run([sys.executable, __file__, "_cost_one", size, str(args.window)],
                              capture_output=True, text=True)
         if run.returncode:
             print(f"{size} | failed: {run.stderr.strip().splitlines()[-1]}", flush=True)
             continue
         r = json.loads(run.stdout.strip().splitlines()[-1])
         n = T * H * W
-        print(f"{size} | {n:,} | {r['cold_s']:.1f} | {r['warm_s']:.1f} | "
+        spans = f"{T} frames" if T <= args.window else f"{args.window} frames, overlap 4"
+        print(f"{size} | {spans} | {n:,} | {r['cold_s']:.1f} | {r['warm_s']:.1f} | "
               f"{r['warm_s'] / n * 1e6:.1f} | {r['peak_gib']:.2f}", flush=True)
 
 
 def main():
-    if len(sys.argv) == 3 and sys.argv[1] == "_cost_one":
-        _cost_one(*(int(v) for v in sys.argv[2].split("x")))
+    if len(sys.argv) == 4 and sys.argv[1] == "_cost_one":
+        _cost_one(*(int(v) for v in sys.argv[2].split("x")), int(sys.argv[3]))
         return
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["accuracy", "cost"])
-    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("what", choices=["accuracy", "cost", "worm"])
+    ap.add_argument("--frames", type=int, default=None,
+                    help="frames per clip (default: accuracy 20, worm 500)")
     ap.add_argument("--scale", type=float, default=0.5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--sizes", nargs="+", default=["20x240x320", "20x480x640"])
+    ap.add_argument("--sizes", nargs="+", default=["20x240x320", "20x480x640", "100x480x640"])
+    ap.add_argument("--window", type=int, default=20,
+                    help="cost and worm: frames per window (default 20)")
     args = ap.parse_args()
-    accuracy(args) if args.what == "accuracy" else cost(args)
+    if args.frames is None:
+        args.frames = 500 if args.what == "worm" else 20
+    {"accuracy": accuracy, "cost": cost, "worm": worm}[args.what](args)
 
 
 if __name__ == "__main__":

@@ -163,14 +163,20 @@ def run(views: int, frames: int, seed: int, methods=("reconstruction",),
     true_rig = scene.rig
     bad = perturb(true_rig, seed + 17)
     rows, ratios = [], []
-    e_true, al = backbone_error(np.asarray(reconstruct(true_rig, curves, valid).points), truth)
-    for name, rig in (("true", true_rig), ("perturbed", bad)):
+    e_true, _ = backbone_error(np.asarray(reconstruct(true_rig, curves, valid).points), truth)
+
+    def score(rig):
+        """(3D error aligned, as % of the length, raw error, camera errors) of a rig."""
         P = np.asarray(reconstruct(rig, curves, valid).points)
         e, al = backbone_error(P, truth)
         raw, _ = backbone_error(P, truth, align=False)
-        rows.append((views, name, e, 100 * e / length, raw, camera_errors(rig, true_rig, al),
-                     ""))
-    fits = [(f"{m}: refined, {lab}", m, known) for m in methods
+        return e, 100 * e / length, raw, camera_errors(rig, true_rig, al)
+
+    for name, rig in (("true", true_rig), ("perturbed", bad)):
+        rows.append((views, name, *score(rig), ""))
+    # each fit: (label, method, refine_rig's extra arguments, compared with the true rig?)
+    fits = [(f"{m}: refined, {lab}", m, {"known_length": known}, known is not None)
+            for m in methods
             for key, lab, known in (("known", "known length", length),
                                     ("baseline", "baseline kept", None)) if key in scales]
     for k in markers:
@@ -178,33 +184,25 @@ def run(views: int, frames: int, seed: int, methods=("reconstruction",),
         t0 = time.perf_counter()
         alone = refine_calibration(bad.cameras, image, world, refine_points=False,
                                    max_steps=fit_options.get("max_steps", 50), throw=False)
-        rig = Rig(alone.cameras, bad.names, bad.image_sizes)
         took = time.perf_counter() - t0
-        P = np.asarray(reconstruct(rig, curves, valid).points)
-        e, al = backbone_error(P, truth)
-        raw, _ = backbone_error(P, truth, align=False)
-        rows.append((views, f"{k} markers alone (no prior)", e, 100 * e / length, raw,
-                     camera_errors(rig, true_rig, al),
+        rows.append((views, f"{k} markers alone (no prior)",
+                     *score(Rig(alone.cameras, bad.names, bad.image_sizes)),
                      f"{int(alone.num_steps)} steps, {took:.0f} s; marker rms "
                      f"{float(np.mean(np.asarray(alone.rms))):.2f} px"))
-        fits += [(f"{m}: refined, {k} markers", m, {"points_world": world,
-                                                    "points_image": image}) for m in methods]
-    for label, method, known in fits:
-        extra = known if isinstance(known, dict) else {"known_length": known}
+        fits += [(f"{m}: refined, {k} markers", m,
+                  {"points_world": world, "points_image": image}, True) for m in methods]
+    for label, method, extra, compared in fits:
         t0 = time.perf_counter()
         fit = refine_rig(bad, curves, valid, method=method, **extra, **fit_options)
         took = time.perf_counter() - t0
-        P = np.asarray(reconstruct(fit.rig, curves, valid).points)
-        e, al = backbone_error(P, truth)
-        raw, _ = backbone_error(P, truth, align=False)
+        e, *rest = score(fit.rig)
         note = (f"{int(fit.num_steps)} steps, {took:.0f} s; scale ×{fit.scale:.4f}; curve residual"
                 f" {fit.before['curve_px']:.2f} → {fit.after['curve_px']:.2f} px, ends "
                 f"{fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px")
-        if isinstance(known, dict):
+        if "points_world" in extra:
             note += f"; marker rms {float(np.mean(np.asarray(fit.calibration_rms))):.2f} px"
-        rows.append((views, label, e, 100 * e / length, raw,
-                     camera_errors(fit.rig, true_rig, al), note))
-        if known is not None:
+        rows.append((views, label, e, *rest, note))
+        if compared:
             ratios.append((label, e / e_true))
     for label, ratio in ratios:
         rows.append((views, f"{label} / true", ratio, None, None, None,

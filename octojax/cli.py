@@ -408,14 +408,15 @@ def cmd_calibrate_checkerboard(args) -> int:
     return _write_and_report(res.rig, rows, args)
 
 
-def _read_markers(world_csv, image_csvs, n_cameras: int) -> dict:
-    """Calibration markers for ``refine_rig``: world points (M, 3) from one CSV, pixels
-    (V, M, 2) from one CSV per camera (rows matching; blank or nan where not seen)."""
+def _read_markers(world_csv, image_csvs, n_cameras: int | None = None) -> dict:
+    """Calibration markers: world points (M, 3) from one CSV, pixels (V, M, 2) from one CSV
+    per camera (rows matching; blank or nan where not seen), as ``refine_rig`` takes them.
+    ``n_cameras``: the count of image CSVs required (None: any)."""
     import numpy as np
 
     from octojax.io.points import read_points_csv
 
-    if len(image_csvs) != n_cameras:
+    if n_cameras is not None and len(image_csvs) != n_cameras:
         raise InputError(f"--points-image: {len(image_csvs)} files for {n_cameras} cameras; "
                          "give one per camera, in calibration order.")
     world = read_points_csv(world_csv, 3)
@@ -430,17 +431,11 @@ def _read_markers(world_csv, image_csvs, n_cameras: int) -> dict:
 def cmd_calibrate_object(args) -> int:
     from octojax.geometry import Rig
     from octojax.geometry.refine import fit_camera
-    from octojax.io.points import read_points_csv
 
-    world = read_points_csv(args.points_world, 3)
+    markers = _read_markers(args.points_world, args.points_image)
+    world = markers["points_world"]
     fits, rows = [], []
-    for v, path in enumerate(args.points_image):
-        image = read_points_csv(path, 2)
-        if len(image) != len(world):
-            raise InputError(
-                f"{path}: {len(image)} image points but {args.points_world} has {len(world)};"
-                " rows must correspond (leave a row blank or nan where a point is not marked)."
-            )
+    for v, image in enumerate(markers["points_image"]):
         ok = np.all(np.isfinite(image), axis=1)
         fit = fit_camera(world[ok], image[ok], distortion=args.distortion)
         fits.append(fit)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
+from scipy import sparse
 
 from octojax.errors import InputError
 from octojax.segment.coarsen import (
@@ -56,18 +57,21 @@ class SWAParams:
 
 @dataclass
 class Level:
-    """One level s ≥ 1: the interpolation P from level s − 1 (padded rows); ``parent`` (N_{s−1},)
-    each node's strongest aggregate (the hard labels' step); the real node count; per
-    aggregate (padded to the level's size) its saliency Γ (padded entries +inf) and volume.
-    Kept only when asked, for checks: ``graph``, the coarse graph (couplings re-weighted and
-    sparsified, as the next level coarsens it), and ``coarsened``, the graph of level s − 1
-    the seeds were chosen on."""
+    """One level s ≥ 1: the interpolation P from level s − 1, a sparse (N_{s−1}, N_s) matrix
+    on the host (the levels' padded sizes; padding rows empty; soft memberships of the voxels
+    are the products ``P1 @ P2 @ …``); ``parent`` (N_{s−1},) each node's strongest aggregate
+    (the hard labels' step); the real node count; per aggregate (padded to the level's size)
+    its saliency Γ (padded entries +inf) and volume. Kept only when asked, for checks:
+    ``interpolation``, P as the padded rows the kernels use; ``graph``, the coarse graph
+    (couplings re-weighted and sparsified, as the next level coarsens it); and
+    ``coarsened``, the graph of level s − 1 the seeds were chosen on."""
 
-    P: Interpolation
+    P: sparse.csr_array
     parent: np.ndarray
     n: int
     gamma: np.ndarray
     volume: np.ndarray
+    interpolation: Interpolation | None = None
     graph: Graph | None = None
     coarsened: Graph | None = None
 
@@ -107,15 +111,26 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         P = interpolation(g, seeds, bucket(capacity, 8, fine=True), params.sparsify)
         coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop,
                                params.alpha_std if s >= params.std_from else 0.0)
-        cols, vals = np.asarray(P.cols), np.asarray(P.vals)
-        parent = cols[np.arange(len(cols)), np.argmax(vals, axis=1)]
-        pyr.levels.append(Level(P, parent, nc, np.asarray(saliency(coarse, cut)),
-                                np.asarray(coarse.volume), coarse if keep_graphs else None,
-                                g if keep_graphs else None))
+        # the padded rows are not kept (their memory bounds the next level's peak): P goes
+        # to the host as a sparse matrix of its nonzero entries
+        Ph, parent = _on_host(P, coarse.n_nodes)
+        pyr.levels.append(Level(Ph, parent, nc, np.asarray(saliency(coarse, cut)),
+                                np.asarray(coarse.volume), *((P, coarse, g) if keep_graphs
+                                                             else ())))
+        del P, cut
         if progress is not None:
             progress("SWA levels", s, params.max_levels)
         g, n = coarse, nc
     return pyr
+
+
+def _on_host(P: Interpolation, n_coarse: int) -> tuple[sparse.csr_array, np.ndarray]:
+    """P's padded rows as a host CSR matrix (N, n_coarse), and each row's strongest column."""
+    cols, vals = np.asarray(P.cols), np.asarray(P.vals)
+    parent = cols[np.arange(len(cols)), np.argmax(vals, axis=1)]
+    nz = vals > 0
+    indptr = np.concatenate([[0], np.cumsum(np.sum(nz, axis=1))])
+    return sparse.csr_array((vals[nz], cols[nz], indptr), shape=(len(cols), n_coarse)), parent
 
 
 def labels(pyramid: Pyramid, level: int) -> np.ndarray:

@@ -33,9 +33,12 @@ def pyramid():
 
 
 def _dense_P(level):
-    P = np.zeros((level.P.cols.shape[0], level.graph.n_nodes))
-    np.add.at(P, (np.repeat(np.arange(P.shape[0]), level.P.cols.shape[1]),
-                  np.asarray(level.P.cols).reshape(-1)), np.asarray(level.P.vals).reshape(-1))
+    """The level's kernel rows (padded) as a dense matrix; the host copy must equal it."""
+    cols, vals = np.asarray(level.interpolation.cols), np.asarray(level.interpolation.vals)
+    P = np.zeros((cols.shape[0], level.graph.n_nodes))
+    np.add.at(P, (np.repeat(np.arange(P.shape[0]), cols.shape[1]), cols.reshape(-1)),
+              vals.reshape(-1))
+    assert np.array_equal(level.P.toarray(), P)
     return P
 
 
@@ -59,15 +62,15 @@ def test_beta_rule_and_interpolation_rows(pyramid):
         g = lv.coarsened
         W = dense_weights(g)
         np.fill_diagonal(W, 0.0)
-        seeds = np.asarray(lv.P.seeds)
+        seeds = np.asarray(lv.interpolation.seeds)
         valid = np.asarray(g.valid)
         strength = W.sum(1)
         to_c = W[:, seeds].sum(1)
         others = valid & ~seeds
         assert np.all(to_c[others] >= beta * strength[others] - 1e-9)
-        rows = np.asarray(lv.P.vals).sum(1)
+        rows = _dense_P(lv).sum(1)
         assert np.allclose(rows[valid], 1.0) and np.allclose(rows[~valid], 0.0)
-        assert np.all(np.asarray(lv.P.vals) >= 0)
+        assert np.all(lv.P.data > 0)
 
 
 def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
@@ -75,7 +78,8 @@ def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
     lv = pyr.levels[0]
     P = _dense_P(lv)
     W = dense_weights(lv.coarsened, plain=True)
-    exact, cut = galerkin(lv.coarsened, lv.P, lv.graph.n_nodes, alpha_intensity=0.0, drop=0.0)
+    exact, cut = galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes,
+                          alpha_intensity=0.0, drop=0.0)
     Wc = dense_weights(exact, plain=True)
     assert np.allclose(Wc, P.T @ W @ P, atol=1e-10)
     assert np.allclose(np.asarray(cut), np.asarray(exact.degree()))
@@ -92,8 +96,9 @@ def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level
     # many chunks of a few terms, a table far too small at first (doubled until it fits)
     pyr, _, _ = pyramid
     lv = pyr.levels[level]
-    args = (lv.coarsened, lv.P, lv.graph.n_nodes)
-    whole, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
+    args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
+    whole, cut = galerkin(*args,
+                          alpha_intensity=0.0, drop=0.0)
     parts, cut2 = galerkin(*args, alpha_intensity=0.0, drop=0.0, chunk=64, table=8)
     assert np.allclose(dense_weights(parts, plain=True), dense_weights(whole, plain=True),
                        atol=1e-12)
@@ -107,8 +112,9 @@ def test_dropped_couplings_stay_in_the_cut(pyramid):
     # carries them up through P
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
-    args = (lv.coarsened, lv.P, lv.graph.n_nodes)
-    exact, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
+    args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
+    exact, cut = galerkin(*args,
+                          alpha_intensity=0.0, drop=0.0)
     sparse, cut_sparse = galerkin(*args, alpha_intensity=0.0, drop=0.5)
     assert np.count_nonzero(sparse.plain) < np.count_nonzero(exact.plain)
     assert np.allclose(np.asarray(sparse.degree() + sparse.dropped), np.asarray(exact.degree()))
@@ -116,9 +122,11 @@ def test_dropped_couplings_stay_in_the_cut(pyramid):
     up = pyr.levels[1]
     P1 = _dense_P(up)
     carried = P1.T @ np.asarray(sparse.dropped)
-    above, cut_up = galerkin(sparse, up.P, up.graph.n_nodes, alpha_intensity=0.0, drop=0.0)
+    above, cut_up = galerkin(sparse, up.interpolation, up.graph.n_nodes,
+                             alpha_intensity=0.0, drop=0.0)
     alone = eqx.tree_at(lambda g: g.dropped, sparse, jnp.zeros_like(sparse.dropped))
-    _, cut_alone = galerkin(alone, up.P, up.graph.n_nodes, alpha_intensity=0.0, drop=0.0)
+    _, cut_alone = galerkin(alone, up.interpolation, up.graph.n_nodes,
+                            alpha_intensity=0.0, drop=0.0)
     assert np.allclose(np.asarray(above.dropped), carried)
     assert np.allclose(np.asarray(cut_up), np.asarray(cut_alone) + carried)
 
@@ -128,7 +136,7 @@ def test_coarse_couplings_are_reweighted_by_each_feature(pyramid):
 
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
-    args = (lv.coarsened, lv.P, lv.graph.n_nodes)
+    args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
     alphas = np.array([3.0, 5.0])
     g, _ = galerkin(*args, alpha_intensity=alphas[0], alpha_std=alphas[1])
     f = np.asarray(g.features)
@@ -148,7 +156,7 @@ def test_a_level_too_large_to_index_names_window_and_scale(pyramid, monkeypatch)
     lv = pyr.levels[0]
     monkeypatch.setattr(coarsen, "count_terms", lambda g, P: (0, 3.0e9, 0))
     with pytest.raises(InputError, match="window.*scale"):
-        galerkin(lv.coarsened, lv.P, lv.graph.n_nodes)
+        galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes)
 
 
 def test_saliency_matches_the_finest_graph(pyramid):
