@@ -167,12 +167,14 @@ def _cost_one(T, H, W, window):
     """In this process: segment a (T, H, W) volume twice; print JSON."""
     sc = make_scene("reach", "medium", frames=T, size=(W, H), seed=0)
     click = [np.r_[sc.backbone2d[0, 0, sc.backbone2d.shape[2] // 2], 0]]
+    video = sc.videos[0].copy()
+    del sc  # the peak measured is the segmentation's (with Python and JAX loaded)
     params = SegmentationParams(scale=1.0, window=0 if T <= window else window,
                                 swa=SWAParams())
     times = []
     for _ in range(2):
         t0 = time.perf_counter()
-        segment_video(sc.videos[0], click, "auto", params)
+        segment_video(video, click, "auto", params)
         times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # GiB (Linux: KiB)
     print(json.dumps({"cold_s": times[0], "warm_s": times[1], "peak_gib": peak}))

@@ -147,6 +147,7 @@ def segment_video(video, clicks, level: int | str = "auto",
         levels[k], n_segments[k] = s, len(ids)
         if step == 0:
             first_pyramid, first_clicks = pyr, local
+        del pyr, lab  # before the next window's pyramid is built: memory is one window's
         if progress is not None:
             progress("segmentation windows", step + 1, len(spans))
     return VideoSegmentation(upscale(soft, (W, H)), levels, spans, n_segments, k0, first_pyramid,
