@@ -97,8 +97,7 @@ def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level
     pyr, _, _ = pyramid
     lv = pyr.levels[level]
     args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
-    whole, cut = galerkin(*args,
-                          alpha_intensity=0.0, drop=0.0)
+    whole, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
     parts, cut2 = galerkin(*args, alpha_intensity=0.0, drop=0.0, chunk=64, table=8)
     assert np.allclose(dense_weights(parts, plain=True), dense_weights(whole, plain=True),
                        atol=1e-12)
@@ -113,8 +112,7 @@ def test_dropped_couplings_stay_in_the_cut(pyramid):
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
     args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
-    exact, cut = galerkin(*args,
-                          alpha_intensity=0.0, drop=0.0)
+    exact, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
     sparse, cut_sparse = galerkin(*args, alpha_intensity=0.0, drop=0.5)
     assert np.count_nonzero(sparse.plain) < np.count_nonzero(exact.plain)
     assert np.allclose(np.asarray(sparse.degree() + sparse.dropped), np.asarray(exact.degree()))
