@@ -249,10 +249,13 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     i, j, w, count, nnz = _fine_pairs(graph, P)
     # the pairs with terms, first: one chunk's terms then lie within chunk + 1 consecutive
     # pairs (padded with empty ones past the end, to slice them)
-    n = i.shape[0] + chunk + 1
+    m0 = i.shape[0]
+    n = m0 + chunk + 1
     pos = jnp.where(count > 0, jnp.cumsum(count > 0) - 1, n)
-    i, j, w, count = (jnp.zeros((n,), x.dtype).at[pos].set(x, mode="drop")
-                      for x in (i, j, w, count))
+    # each slot's pair (m0: none), and the pairs gathered from it: no scattered copies
+    at = jnp.full((n,), m0, jnp.int32).at[pos].set(jnp.arange(m0, dtype=jnp.int32),
+                                                   mode="drop")
+    i, j, w, count = (x.at[at].get(mode="fill", fill_value=0) for x in (i, j, w, count))
     start = jnp.cumsum(count) - count
     total = jnp.sum(count)
     t = jnp.arange(chunk, dtype=start.dtype)
@@ -289,21 +292,12 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     return (table.lo, table.hi, table.weight, diag), placed
 
 
-@functools.partial(jax.jit, static_argnames=("n_coarse", "n_used"))
-def _coarse_pairs(graph: Graph, P: Interpolation, table_lo, table_hi, table_weight, diag,
-                  n_coarse: int, n_used: int, alphas, drop):
-    """From the filled table of :func:`_galerkin_table`: its used slots gathered, in order,
-    into ``n_used`` entries (at least the used count; a table is at most about half full, so
-    every array below is smaller than the table), then volumes, features, cut, re-weighted
-    couplings and which pairs stay. Sums match the table's to the bit: the order is kept,
-    and the empty slots only added zeros."""
-    taken = table_lo >= 0
-    pos = jnp.where(taken, jnp.cumsum(taken) - 1, n_used)
-    lo, hi, wc = (jnp.zeros((n_used + 1,), x.dtype).at[pos].set(x, mode="drop")[:n_used]
-                  for x in (jnp.maximum(table_lo, 0), jnp.maximum(table_hi, 0),
-                            jnp.where(taken, table_weight, 0.0)))
-    used = jnp.arange(n_used) < jnp.sum(taken)
-    cut = jax.ops.segment_sum(wc, lo, n_coarse) + jax.ops.segment_sum(wc, hi, n_coarse)
+@functools.partial(jax.jit, static_argnames="n_coarse")
+def _coarse_nodes(graph: Graph, P: Interpolation, n_coarse: int):
+    """Per aggregate (n_coarse,): volume ``V_K = Σ_i P_iK V_i``, features ``Q_K = Σ_i P_iK
+    V_i Q_i / V_K`` (n_coarse, F) and the dropped couplings carried up, ``Σ_i P_iK
+    dropped_i``. Needs no table: run before it is filled, so its (N·m)-sized products never
+    share memory with it."""
     pv = P.vals * graph.volume[:, None]  # (N, m) P_iK V_i
     rows = P.cols.reshape(-1)
     vol = jax.ops.segment_sum(pv.reshape(-1), rows, n_coarse)
@@ -319,6 +313,24 @@ def _coarse_pairs(graph: Graph, P: Interpolation, table_lo, table_hi, table_weig
     feats = lax.fori_loop(0, F, add_feature, jnp.zeros((n_coarse, F), pv.dtype)) / \
         jnp.maximum(vol, _TINY)[:, None]
     below = jax.ops.segment_sum((P.vals * graph.dropped[:, None]).reshape(-1), rows, n_coarse)
+    return vol, feats, below
+
+
+@functools.partial(jax.jit, static_argnames=("n_coarse", "n_used"))
+def _coarse_pairs(table_lo, table_hi, table_weight, feats, below, n_coarse: int, n_used: int,
+                  alphas, drop):
+    """From the filled table of :func:`_galerkin_table`: its used slots gathered, in order,
+    into ``n_used`` entries (at least the used count; a table is at most about half full, so
+    every array below is smaller than the table), then the cut, the re-weighted couplings and
+    which pairs stay (``feats``, ``below``: from :func:`_coarse_nodes`). Sums match the
+    table's to the bit: the order is kept, and the empty slots only added zeros."""
+    taken = table_lo >= 0
+    pos = jnp.where(taken, jnp.cumsum(taken) - 1, n_used)
+    lo, hi, wc = (jnp.zeros((n_used + 1,), x.dtype).at[pos].set(x, mode="drop")[:n_used]
+                  for x in (jnp.maximum(table_lo, 0), jnp.maximum(table_hi, 0),
+                            jnp.where(taken, table_weight, 0.0)))
+    used = jnp.arange(n_used) < jnp.sum(taken)
+    cut = jax.ops.segment_sum(wc, lo, n_coarse) + jax.ops.segment_sum(wc, hi, n_coarse)
     q = _contrasts(feats)  # per aggregate, then gathered per pair
     contrast = jnp.abs(q[lo] - q[hi])
     wr = wc * jnp.exp(-alphas[0] * contrast[:, 0]) * jnp.exp(-alphas[1] * contrast[:, 1])
@@ -331,7 +343,7 @@ def _coarse_pairs(graph: Graph, P: Interpolation, table_lo, table_hi, table_weig
     lost = jnp.where(used & ~keep, wc, 0.0)
     dropped = below + jax.ops.segment_sum(lost, lo, n_coarse) + jax.ops.segment_sum(
         lost, hi, n_coarse)
-    return lo, hi, wr, wc, keep, diag, vol, feats, dropped, cut + below
+    return (lo, hi, wr, wc, keep, dropped), cut + below
 
 
 def _contrasts(feats):
@@ -342,7 +354,7 @@ def _contrasts(feats):
 
 
 @functools.partial(jax.jit, static_argnames="n_pairs")
-def _compact(lo, hi, wr, wc, keep, diag, vol, feats, dropped, n_valid, n_pairs: int) -> Graph:
+def _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, n_valid, n_pairs: int) -> Graph:
     """The kept pairs of the table as ``n_pairs`` undirected edges, both directions stored."""
     pos = jnp.where(keep, jnp.cumsum(keep) - 1, n_pairs)
     a = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(lo)[:n_pairs]
@@ -358,7 +370,7 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
              drop: float = 0.0, alpha_std: float = 0.0, chunk: int = 1 << 21,
              table: int | None = None) -> tuple[Graph, Float[Array, " Nc"]]:
     """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut (host
-    function; four jitted steps).
+    function; five jitted steps).
 
     Couplings ``W_c = Pᵀ W P`` of the plain couplings, summed term by term (``w_ij P_iK
     P_jL``, each undirected edge once) *(no sort: the terms are coalesced in a hash table
@@ -393,6 +405,7 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     # table at most about half full keeps probing short. One too small is doubled.
     size = bucket(min(n_terms, 2 * n_fine) + n_coarse, 1 << 12, fine=True) \
         if table is None else table
+    nodes = _coarse_nodes(graph, P, n_coarse)  # (vol, feats, below)
     while True:
         filled, placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size)
         if bool(placed):
@@ -401,11 +414,14 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
             raise RuntimeError(f"Galerkin hash table of {size} slots could not hold the "
                                f"pairs of {n_terms} terms; please report this.")
         size *= 2
-    n_used = bucket(int(jnp.sum(filled[0] >= 0)), 1 << 13, fine=True)
-    *pairs, cut = _coarse_pairs(graph, P, *filled, n_coarse, n_used, alphas, drop)
+    lo, hi, weight, diag = filled
     del filled
+    n_used = bucket(int(jnp.sum(lo >= 0)), 1 << 13, fine=True)
+    pairs, cut = _coarse_pairs(lo, hi, weight, nodes[1], nodes[2], n_coarse, n_used, alphas,
+                               drop)
+    del lo, hi, weight
     n_pairs = bucket(int(jnp.sum(pairs[4])), 1 << 13, fine=True)
-    return _compact(*pairs, P.n_coarse, n_pairs), cut
+    return _compact(*pairs, diag, *nodes[:2], P.n_coarse, n_pairs), cut
 
 
 def bucket(n: int, least: int = 8, fine: bool = False) -> int:
