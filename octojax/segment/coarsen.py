@@ -405,7 +405,7 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     # table at most about half full keeps probing short. One too small is doubled.
     size = bucket(min(n_terms, 2 * n_fine) + n_coarse, 1 << 12, fine=True) \
         if table is None else table
-    nodes = _coarse_nodes(graph, P, n_coarse)  # (vol, feats, below)
+    vol, feats, below = _coarse_nodes(graph, P, n_coarse)
     while True:
         filled, placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size)
         if bool(placed):
@@ -417,11 +417,10 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     lo, hi, weight, diag = filled
     del filled
     n_used = bucket(int(jnp.sum(lo >= 0)), 1 << 13, fine=True)
-    pairs, cut = _coarse_pairs(lo, hi, weight, nodes[1], nodes[2], n_coarse, n_used, alphas,
-                               drop)
+    pairs, cut = _coarse_pairs(lo, hi, weight, feats, below, n_coarse, n_used, alphas, drop)
     del lo, hi, weight
     n_pairs = bucket(int(jnp.sum(pairs[4])), 1 << 13, fine=True)
-    return _compact(*pairs, diag, *nodes[:2], P.n_coarse, n_pairs), cut
+    return _compact(*pairs, diag, vol, feats, P.n_coarse, n_pairs), cut
 
 
 def bucket(n: int, least: int = 8, fine: bool = False) -> int:
