@@ -129,10 +129,11 @@ def accuracy(args):
         datasets.append(("worm (real)", _worm(args.frames)))
     print(f"\nmean IoU with the true masks; {args.frames} frames, pyramid at scale "
           f"{args.scale} (worm: scale 1); seconds per view in brackets")
-    print("data | " + " | ".join(METHODS))
+    methods = {k: v for k, v in METHODS.items() if args.methods is None or k in args.methods}
+    print("data | " + " | ".join(methods))
     for name, views in datasets:
         cells = []
-        for fn in METHODS.values():
+        for fn in methods.values():
             ious, secs = [], []
             for video, truth, clicks in views:
                 scale = 1.0 if name.startswith("worm") else args.scale
@@ -206,6 +207,8 @@ def main():
     ap.add_argument("--frames", type=int, default=None,
                     help="frames per clip (default: accuracy 20, worm 500)")
     ap.add_argument("--scale", type=float, default=0.5)
+    ap.add_argument("--methods", nargs="+", choices=list(METHODS), default=None,
+                    help="accuracy: only these methods (default: all)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sizes", nargs="+", default=["20x240x320", "20x480x640", "100x480x640"])
     ap.add_argument("--window", type=int, default=20,

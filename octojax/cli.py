@@ -139,6 +139,8 @@ def cmd_track(args) -> int:
 
 
 def cmd_annotate(args) -> int:
+    import faulthandler
+    import signal
     import webbrowser
 
     from octojax.io.annotate import AnnotationServer, AnnotationSession
@@ -151,6 +153,8 @@ def cmd_annotate(args) -> int:
         if view.error is not None:
             print(f"octojax annotate: error: {view.error}", file=sys.stderr)
     server = AnnotationServer(session, port=args.port)
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID` prints every thread's stack: a stuck stop
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     print(f"octojax annotate: serving {args.config} on {server.url} (this machine only); "
           "Ctrl-C stops")
     for view, url in zip(session.views, server.view_urls(), strict=True):
@@ -162,7 +166,8 @@ def cmd_annotate(args) -> int:
     except KeyboardInterrupt:
         pass
     print("octojax annotate: stopped; " + ("the config holds the saved annotations" if
-                                            server.saved.is_set() else "nothing was saved"))
+                                            server.saved.is_set() else "nothing was saved"),
+          flush=True)
     return 0
 
 

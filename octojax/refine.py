@@ -92,8 +92,12 @@ def backbone_residuals(
     frames and invalid points contribute zeros).
     """
     params = ReconstructionParams() if params is None else params
-    curves = jnp.asarray(curves)
-    valid = jnp.asarray(valid, bool)
+    return _backbone_residuals(rig, jnp.asarray(curves), jnp.asarray(valid, bool),
+                               traced_floats(params))
+
+
+@eqx.filter_jit
+def _backbone_residuals(rig, curves, valid, params):
     b = _reconstruct(rig, curves, valid, params)
     X = b.points  # (T, n, 3), NaN in failed frames
     frame_ok = jnp.all(jnp.isfinite(X), axis=(-2, -1))
@@ -325,10 +329,6 @@ def refine_rig(
                          " the scale.")
     if known_length is not None and not float(known_length) > 0:
         raise InputError(f"`known_length` must be positive; got {known_length}.")
-    before = backbone_residuals(rig, curves, valid, params)
-    if not np.any(np.asarray(before.frame_ok)):
-        raise InputError("no frame has a 3D backbone with the initial rig: check the 2D "
-                         "backbones and that the rig's cameras are in the right order.")
     if method not in ("reconstruction", "curves"):
         raise InputError(f"`method` must be 'reconstruction' or 'curves'; got {method!r}.")
     if with_points and (np.ndim(points_world) != 2 or np.shape(points_world)[1] != 3
@@ -342,6 +342,10 @@ def refine_rig(
                          f"{calibration_weight}.")
     if n_curve_points < 3:
         raise InputError(f"`n_curve_points` must be at least 3; got {n_curve_points}.")
+    before = backbone_residuals(rig, curves, valid, params)
+    if not np.any(np.asarray(before.frame_ok)):
+        raise InputError("no frame has a 3D backbone with the initial rig: check the 2D "
+                         "backbones and that the rig's cameras are in the right order.")
     cams0 = rig.cameras
     prior = intrinsics_prior if refine_intrinsics else None
     dtype = curves.dtype

@@ -417,10 +417,12 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     lo, hi, weight, diag = filled
     del filled
     n_used = bucket(int(jnp.sum(lo >= 0)), 1 << 13, fine=True)
-    pairs, cut = _coarse_pairs(lo, hi, weight, feats, below, n_coarse, n_used, alphas, drop)
-    del lo, hi, weight
-    n_pairs = bucket(int(jnp.sum(pairs[4])), 1 << 13, fine=True)
-    return _compact(*pairs, diag, vol, feats, P.n_coarse, n_pairs), cut
+    # the table's keys are rebound to the used pairs' (the table's arrays are freed)
+    (lo, hi, wr, wc, keep, dropped), cut = _coarse_pairs(lo, hi, weight, feats, below, n_coarse,
+                                                         n_used, alphas, drop)
+    del weight
+    n_pairs = bucket(int(jnp.sum(keep)), 1 << 13, fine=True)
+    return _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, P.n_coarse, n_pairs), cut
 
 
 def bucket(n: int, least: int = 8, fine: bool = False) -> int:

@@ -304,6 +304,7 @@ def test_cli_serves_on_loopback_and_saves_polygons_for_masks(scene, tmp_path):
     import signal
     import subprocess
     import sys
+    import time
 
     from octojax.io import write_npz
 
@@ -342,10 +343,12 @@ def test_cli_serves_on_loopback_and_saves_polygons_for_masks(scene, tmp_path):
         proc.send_signal(signal.SIGINT)
         try:
             rest, _ = proc.communicate(timeout=60)
-        except subprocess.TimeoutExpired:  # not left running after a failed test
+        except subprocess.TimeoutExpired:  # not left running after a failed test; the
+            proc.send_signal(signal.SIGUSR1)  # CLI prints every thread's stack: where it hung
+            time.sleep(2)
             proc.kill()
-            proc.communicate()
-            raise
+            rest, _ = proc.communicate()
+            pytest.fail(f"`octojax annotate` did not stop within 60 s of Ctrl-C:\n{rest}")
     assert proc.returncode == 0 and "the config holds the saved annotations" in rest, rest
     config = load_config(cfg)
     assert config.masks is not None
