@@ -21,6 +21,7 @@ from octojax.segment.pyramid import (
     auto_level,
     build_pyramid,
     labels,
+    level_labels,
     propose_level,
     silhouettes,
 )
@@ -46,6 +47,7 @@ __all__ = [
     "galerkin",
     "interpolation",
     "labels",
+    "level_labels",
     "normalized_saliency",
     "propose_level",
     "saliency",

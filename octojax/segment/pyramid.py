@@ -5,10 +5,12 @@ work jitted on arrays padded to powers of two) until the graph stops shrinking. 
 keeps the interpolation P (as padded rows), the plain Galerkin graph (volumes, features,
 couplings, internal couplings) and the saliency Γ of every aggregate.
 
-Labels are hard and top-down *(a departure: the method's memberships are the products
-``P0 P1 … P(s−1)``, sharpened between levels; we assign every node to its strongest parent,
-level by level, which is that product with sharpening at d1 = 0.5 and keeps memory at one
-integer per voxel)*. Level 0's labels are the voxels themselves.
+Labels are hard and top-down, as the method has them: the memberships of the voxels in the
+aggregates of level s are the products ``P1 P2 … Ps``, sharpened after every product (entries
+below d1 = 0.15 → 0, above 1 − d1 → 1, rows renormalised), and a voxel's label is its
+strongest membership. :func:`level_labels` walks the levels once; voxels whose memberships
+are a single 1 (most of them) are carried as one integer, the others as sparse rows. Level
+0's labels are the voxels themselves.
 """
 
 from __future__ import annotations
@@ -58,16 +60,15 @@ class SWAParams:
 @dataclass
 class Level:
     """One level s ≥ 1: the interpolation P from level s − 1, a sparse (N_{s−1}, N_s) matrix
-    on the host (the levels' padded sizes; padding rows empty; soft memberships of the voxels
-    are the products ``P1 @ P2 @ …``); ``parent`` (N_{s−1},) each node's strongest aggregate
-    (the hard labels' step); the real node count; per aggregate (padded to the level's size)
-    its saliency Γ (padded entries +inf) and volume. Kept only when asked, for checks:
-    ``interpolation``, P as the padded rows the kernels use; ``graph``, the coarse graph
-    (couplings re-weighted and sparsified, as the next level coarsens it); and
+    on the host (the levels' padded sizes; padding rows empty; the voxels' memberships are
+    the products ``P1 @ P2 @ …``, sharpened: :func:`level_labels`); the real node count; per
+    aggregate (padded to the level's size) its saliency Γ (padded entries +inf) and volume.
+    Kept only when asked, for checks: ``interpolation``, P as the padded rows the kernels
+    use; ``graph``, the coarse graph (couplings re-weighted and sparsified, as the next
+    level coarsens it); and
     ``coarsened``, the graph of level s − 1 the seeds were chosen on."""
 
     P: sparse.csr_array
-    parent: np.ndarray
     n: int
     gamma: np.ndarray
     volume: np.ndarray
@@ -113,8 +114,7 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
                                params.alpha_std if s >= params.std_from else 0.0)
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
         # to the host as a sparse matrix of its nonzero entries
-        Ph, parent = _on_host(P, coarse.n_nodes)
-        pyr.levels.append(Level(Ph, parent, nc, np.asarray(saliency(coarse, cut)),
+        pyr.levels.append(Level(_on_host(P, coarse.n_nodes), nc, np.asarray(saliency(coarse, cut)),
                                 np.asarray(coarse.volume), *((P, coarse, g) if keep_graphs
                                                              else ())))
         del P, cut
@@ -124,13 +124,72 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
     return pyr
 
 
-def _on_host(P: Interpolation, n_coarse: int) -> tuple[sparse.csr_array, np.ndarray]:
-    """P's padded rows as a host CSR matrix (N, n_coarse), and each row's strongest column."""
+def _on_host(P: Interpolation, n_coarse: int) -> sparse.csr_array:
+    """P's padded rows as a host CSR matrix (N, n_coarse) of their nonzero entries."""
     cols, vals = np.asarray(P.cols), np.asarray(P.vals)
-    parent = cols[np.arange(len(cols)), np.argmax(vals, axis=1)]
     nz = vals > 0
     indptr = np.concatenate([[0], np.cumsum(np.sum(nz, axis=1))])
-    return sparse.csr_array((vals[nz], cols[nz], indptr), shape=(len(cols), n_coarse)), parent
+    return sparse.csr_array((vals[nz], cols[nz], indptr), shape=(len(cols), n_coarse))
+
+
+SHARPEN = 0.15
+"""d1, the memberships' sharpening between levels (ALGORITHMS.md §3.1)."""
+
+
+def _sharpened(M: sparse.csr_array, d1: float) -> sparse.csr_array:
+    """Rows of memberships (summing to 1) sharpened: entries below d1 → 0 (a row keeps its
+    largest), above 1 − d1 → 1, each row renormalised to sum 1. Empty rows stay empty."""
+    counts = np.diff(M.indptr)
+    rows = np.repeat(np.arange(len(counts)), counts)
+    full = counts > 0
+    top = np.zeros(len(counts), M.data.dtype)
+    top[full] = np.maximum.reduceat(M.data, M.indptr[:-1][full])
+    keep = (M.data >= d1) | (M.data >= top[rows])
+    data = np.where(M.data > 1 - d1, 1.0, M.data)[keep].astype(M.data.dtype)
+    rows = rows[keep]
+    total = np.bincount(rows, data, minlength=len(counts))
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(counts)))])
+    return sparse.csr_array((data / total[rows], M.indices[keep], indptr), shape=M.shape)
+
+
+def _strongest(M: sparse.csr_array) -> np.ndarray:
+    """Each (nonempty) row's column of its largest entry, the lowest column of equals."""
+    rows = np.repeat(np.arange(M.shape[0]), np.diff(M.indptr))
+    top = np.maximum.reduceat(M.data, M.indptr[:-1])
+    return np.minimum.reduceat(np.where(M.data == top[rows], M.indices, M.shape[1]),
+                               M.indptr[:-1]).astype(np.int32)
+
+
+def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
+    """Yield, for levels s = 1 … n, the hard labels (n_voxels,) int32 of ``voxels`` (flat
+    indices into the (T, H, W) volume; default every voxel, in order): the strongest of each
+    voxel's sharpened memberships ``sharpen(… sharpen(sharpen(P1) P2) … Ps)`` (§3.1)."""
+    T, H, W = pyramid.shape
+    vox = np.arange(T * H * W) if voxels is None else np.asarray(voxels).ravel()
+    hard = vox.astype(np.int32)  # a voxel whose membership is a single 1: that node; else −1
+    soft_at = np.zeros(0, np.int64)  # the others: their rows of `soft`
+    soft = None
+    for lv in pyramid.levels:
+        S = _sharpened(lv.P, d1)  # a node's row: where a voxel wholly in it goes
+        single = np.diff(S.indptr) == 1
+        lead = np.zeros(S.shape[0], np.int32)
+        lead[single] = S.indices[S.indptr[:-1][single]]
+        if soft is not None:
+            soft = _sharpened(soft @ lv.P, d1)
+        h = np.nonzero(hard >= 0)[0]
+        go = h[~single[hard[h]]]  # wholly in a node that splits
+        rows = S[hard[go]]
+        hard[h] = lead[hard[h]]
+        hard[go] = -1
+        soft = rows if soft is None else sparse.vstack([soft, rows], format="csr")
+        soft_at = np.concatenate([soft_at, go])
+        settled = np.diff(soft.indptr) == 1
+        hard[soft_at[settled]] = soft.indices[soft.indptr[:-1][settled]]
+        soft, soft_at = soft[~settled], soft_at[~settled]
+        lab = hard.copy()
+        if len(soft_at):
+            lab[soft_at] = _strongest(soft)
+        yield lab
 
 
 def labels(pyramid: Pyramid, level: int) -> np.ndarray:
@@ -138,10 +197,11 @@ def labels(pyramid: Pyramid, level: int) -> np.ndarray:
     if not 0 <= level <= pyramid.n_levels:
         raise InputError(f"`level` must be in [0, {pyramid.n_levels}]; got {level}.")
     T, H, W = pyramid.shape
-    lab = np.arange(T * H * W, dtype=np.int32)
-    for lv in pyramid.levels[:level]:
-        lab = lv.parent[lab]
-    return lab.reshape(T, H, W)
+    if level == 0:
+        return np.arange(T * H * W, dtype=np.int32).reshape(T, H, W)
+    for s, lab in enumerate(level_labels(pyramid), 1):
+        if s == level:
+            return lab.reshape(T, H, W)
 
 
 def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
@@ -171,10 +231,9 @@ def auto_level(pyramid: Pyramid, clicks, max_share: float = 0.5) -> int:
     the dropped couplings were counted.)*"""
     T, H, W = pyramid.shape
     clicks = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int)
-    ids = (clicks[:, 2] * H + clicks[:, 1]) * W + clicks[:, 0]  # the clicked voxels, traced up
+    voxels = (clicks[:, 2] * H + clicks[:, 1]) * W + clicks[:, 0]
     scores = []
-    for lv in pyramid.levels:
-        ids = lv.parent[ids]
+    for lv, ids in zip(pyramid.levels, level_labels(pyramid, voxels), strict=True):
         share = np.sum(lv.volume[np.unique(ids)]) / (T * H * W)
         scores.append(float(np.mean(lv.gamma[ids])) if share <= max_share else np.inf)
     return int(np.argmin(scores)) + 1
@@ -203,14 +262,12 @@ def propose_level(pyramid: Pyramid, moving, clicks) -> int:
         raise InputError("`clicks` is empty; give at least one point inside the arm.")
     if np.any((c < 0) | (c >= [W, H, T])):
         raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {c.tolist()}.")
-    ids = (c[:, 2] * H + c[:, 1]) * W + c[:, 0]  # the clicked voxels, traced up
-    lab = np.arange(T * H * W, dtype=np.int32)
+    ids = (c[:, 2] * H + c[:, 1]) * W + c[:, 0]  # the clicked voxels
     flat = moving.ravel()
     scores = []
-    for lv in pyramid.levels:
-        lab, ids = lv.parent[lab], lv.parent[ids]
-        chosen = np.zeros(len(lv.gamma), bool)  # padded: covers every parent id
-        chosen[ids] = True
+    for lv, lab in zip(pyramid.levels, level_labels(pyramid), strict=True):
+        chosen = np.zeros(len(lv.gamma), bool)  # padded: covers every label
+        chosen[lab[ids]] = True
         sil = chosen[lab]
         scores.append(np.sum(sil & flat) / max(np.sum(sil | flat), 1))
     return int(np.argmax(scores)) + 1

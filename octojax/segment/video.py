@@ -18,7 +18,14 @@ import cv2
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.segment.pyramid import Pyramid, SWAParams, auto_level, build_pyramid, labels
+from octojax.segment.pyramid import (
+    Pyramid,
+    SWAParams,
+    auto_level,
+    build_pyramid,
+    labels,
+    level_labels,
+)
 
 
 @dataclass(frozen=True)
@@ -173,17 +180,18 @@ def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray
     neighbour's silhouette over the shared frames nearly as well (IoU ≥ 0.8 × the best) as
     any level's — fine levels match the shared frames closely but barely reach the new ones.
     Returns the level, the segment ids and the level's labels."""
-    found = []
-    for s in range(1, pyr.n_levels + 1):
-        lab = labels(pyr, s)
+    found = []  # those that can still be chosen: IoU ≥ 0.8 × the best so far
+    for s, lab in enumerate(level_labels(pyr), 1):
+        lab = lab.reshape(pyr.shape)
         ids = _carried(lab, previous, known)
         if ids:
             sil = np.isin(lab[known], sorted(ids))
             iou = (sil & previous[known]).sum() / max((sil | previous[known]).sum(), 1)
             found.append((iou, s, ids, lab))
+            best = max(f[0] for f in found)
+            found = [f for f in found if f[0] >= 0.8 * best]
     if not found:
         raise InputError("a window without clicks has no segment inside the neighbouring "
                          "window's silhouette; add a click in it, or use longer windows.")
-    best = max(f[0] for f in found)
-    _, s, ids, lab = max((f for f in found if f[0] >= 0.8 * best), key=lambda f: f[1])
+    _, s, ids, lab = max(found, key=lambda f: f[1])
     return s, ids, lab

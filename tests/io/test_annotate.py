@@ -165,21 +165,34 @@ def _browser():
     return sync_playwright, exe
 
 
-def _best_level(view, scene, v):
-    """What the "user", who knows the truth, picks: the level whose segments under points
-    along the true backbone (every frame of the window) best match the true silhouettes."""
-    from octojax.segment.video import upscale
-
+def _arm_segments(view, scene, v, level):
+    """What the "user", who knows the truth, clicks at ``level`` (§3.1: the segments inside
+    the arm): per frame of the window, the segments lying at least half inside the true
+    silhouette, each as (frame, x, y) in the pyramid's pixels — its most interior pixel
+    there — in the first frame it shows in."""
     a, b = view.window
-    clicks = np.concatenate([np.c_[scene.backbone2d[v, f, 5:-5:10], np.full(9, f)]
-                             for f in range(a, b)])
-    truth = scene.masks[v, a:b]
+    t, h, w = view.small.shape
+    truth = np.stack([cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+                      for m in scene.masks[v, a:b]]) > 0.5
+    lab = view.labels(level)
+    share = np.bincount(lab.ravel(), truth.ravel()) / np.maximum(np.bincount(lab.ravel()), 1)
+    seen, out = set(), []
+    for f in range(t):
+        for k in np.unique(lab[f][truth[f]]):
+            if share[k] >= 0.5 and k not in seen:
+                inside = cv2.distanceTransform((lab[f] == k).astype(np.uint8), cv2.DIST_L2, 3)
+                y, x = np.unravel_index(np.argmax(inside), inside.shape)
+                seen.add(k)
+                out.append((a + f, int(x), int(y)))
+    return out
 
-    def iou(level):
-        sil = upscale(np.isin(view.labels(level), view.chosen(level, clicks)), view.size)
-        return (sil & truth).sum() / (sil | truth).sum()
 
-    return max(range(1, view.n_levels + 1), key=iou)
+def _best_level(view, scene, v):
+    """The level the "user" picks: the finest at which the arm is a handful of segments (at
+    most 8 per frame of the window lie at least half inside it)."""
+    frames = view.window[1] - view.window[0]
+    return next((s for s in range(1, view.n_levels + 1)
+                 if len(_arm_segments(view, scene, v, s)) <= 8 * frames), view.n_levels)
 
 
 def _wait_level(page, level):
@@ -210,26 +223,26 @@ def _annotate_in_page(page, session, scene, v, url, logged):
     page.locator("#level-number").dispatch_event("change")
     _wait_level(page, level)
     assert session.state(v)["level"] == level
-    # segments: in each frame of the window, click the arm where its segment is not chosen yet
+    # segments: click each of the arm's segments, in the first frame it shows in
     box = page.locator("#segments")
-    h, w = view.small.shape[1:]
+    w = view.small.shape[2]
     scale = box.evaluate("c => c.clientWidth") / w  # CSS px per pyramid pixel
-    a, b = view.window
-    n_clicks = 0
-    for f in range(a, b):
-        page.locator("#frame").fill(str(f))
-        page.wait_for_function(f"document.getElementById('segments').dataset.frame === '{f}'")
-        lab = view.labels(level)[f - a]
-        for x, y in scene.backbone2d[v, f, 5:-5:10]:  # the points _best_level used
-            xs, ys = int(round(x * view.sx)), int(round(y * view.sy))
-            if lab[ys, xs] in session.state(v)["chosen"]:
-                continue
-            before = len(session.state(v)["clicks"])
-            box.click(position={"x": (xs + 0.5) * scale, "y": (ys + 0.5) * scale})
-            page.wait_for_function("document.getElementById('level-info').textContent"
-                                   f".includes('· {before + 1} clicks')")
-            assert lab[ys, xs] in session.state(v)["chosen"]
-            n_clicks += 1
+    a = view.window[0]
+    lab = view.labels(level)
+    shown, n_clicks = None, 0
+    for f, xs, ys in _arm_segments(view, scene, v, level):
+        if lab[f - a, ys, xs] in session.state(v)["chosen"]:  # (a click left from before)
+            continue
+        if f != shown:
+            page.locator("#frame").fill(str(f))
+            page.wait_for_function(f"document.getElementById('segments').dataset.frame === '{f}'")
+            shown = f
+        before = len(session.state(v)["clicks"])
+        box.click(position={"x": (xs + 0.5) * scale, "y": (ys + 0.5) * scale})
+        page.wait_for_function("document.getElementById('level-info').textContent"
+                               f".includes('· {before + 1} clicks')")
+        assert lab[f - a, ys, xs] in session.state(v)["chosen"]
+        n_clicks += 1
     # both polygons: the corners of the region the truth's base / tip sweeps
     for kind, corners in (("proximal", scene.annotations[v].proximal_polygon),
                           ("distal", scene.annotations[v].distal_polygon)):

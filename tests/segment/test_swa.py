@@ -13,6 +13,7 @@ from octojax.segment import (
     dense_weights,
     galerkin,
     labels,
+    level_labels,
     silhouettes,
     voxel_graph,
 )
@@ -187,6 +188,38 @@ def test_labels_and_clicked_silhouette(pyramid):
         silhouettes(pyr, 1, [[30, 1, 0]])
     with pytest.raises(InputError, match="level"):
         labels(pyr, pyr.n_levels + 1)
+
+
+def test_labels_are_the_sharpened_products_of_P(pyramid):
+    """Level s's labels: the argmax of sharpen(… sharpen(sharpen(P1) P2) … Ps), sharpening
+    (§3.1, d1 = 0.15) computed here densely, row by row."""
+    pyr, vol, _ = pyramid
+    d1 = 0.15
+
+    def sharpen(row):
+        keep = (row >= d1) | (row == row.max())
+        row = np.where(keep, np.where(row > 1 - d1, 1.0, row), 0.0)
+        return row / row.sum()
+
+    M = np.eye(vol.size)
+    walked = list(level_labels(pyr))
+    assert len(walked) == pyr.n_levels
+    some = [0, 41, 500, vol.size - 1]
+    for s, (lv, lab) in enumerate(zip(pyr.levels, walked, strict=True), 1):
+        M = np.stack([sharpen(r) for r in M @ _dense_P(lv)[:M.shape[1]]])
+        assert np.allclose(M.sum(1), 1)
+        sure = np.ptp(np.sort(M, 1)[:, -2:], axis=1) > 1e-9  # no tie for the strongest
+        assert np.array_equal(lab[sure], np.argmax(M, 1)[sure])
+        assert np.array_equal(labels(pyr, s).reshape(-1), lab)
+        assert np.array_equal(next(iter_at(pyr, some, s)), lab[some])
+    assert np.mean(M.max(1) == 1) > 0.5  # sharpening makes most memberships hard
+
+
+def iter_at(pyr, voxels, level):
+    """The labels of a few voxels at ``level``, walked for those voxels alone."""
+    for s, lab in enumerate(level_labels(pyr, voxels), 1):
+        if s == level:
+            yield lab
 
 
 def test_isolated_voxels_become_seeds():

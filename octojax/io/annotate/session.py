@@ -18,7 +18,7 @@ import os
 import shutil
 import threading
 import tomllib
-from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,7 +79,8 @@ class View:
     proposal_note: str = ""
     edited: bool = False
     composite: bytes = b""
-    _labels: OrderedDict = field(default_factory=OrderedDict)
+    _labels: list = field(default_factory=list)  # levels 1, 2, … as far as walked
+    _walk: Iterator | None = None  # the walk up the levels (level_labels), continued
 
     @property
     def size(self) -> tuple[int, int]:
@@ -91,15 +92,17 @@ class View:
         return 0 if self.pyramid is None else self.pyramid.n_levels
 
     def labels(self, level: int) -> np.ndarray:
-        """(t, h, w) int32 segment labels of the window at ``level`` (a few levels cached)."""
-        from octojax.segment import labels
+        """(t, h, w) int32 segment labels of the window at ``level`` (0: the voxel index).
+        The levels are walked once, upwards as far as asked, and each is kept."""
+        from octojax.segment import labels, level_labels
 
-        if level not in self._labels:
-            self._labels[level] = labels(self.pyramid, level)
-            while len(self._labels) > 4:
-                self._labels.popitem(last=False)
-        self._labels.move_to_end(level)
-        return self._labels[level]
+        if level == 0 or not 0 <= level <= self.n_levels:
+            return labels(self.pyramid, level)  # (an InputError for a level out of range)
+        if self._walk is None:
+            self._walk = level_labels(self.pyramid)
+        while len(self._labels) < level:
+            self._labels.append(next(self._walk).reshape(self.pyramid.shape))
+        return self._labels[level - 1]
 
     def local(self, clicks: np.ndarray) -> np.ndarray:
         """Clicks (K, 3) in the config's coordinates → (K', 3) integer (x, y, frame) in the
