@@ -15,7 +15,10 @@ are a single 1 (most of them) are carried as one integer, the others as sparse r
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 
 import jax.numpy as jnp
 import numpy as np
@@ -125,11 +128,14 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
 
 
 def _on_host(P: Interpolation, n_coarse: int) -> sparse.csr_array:
-    """P's padded rows as a host CSR matrix (N, n_coarse) of their nonzero entries."""
+    """P's padded rows as a host CSR matrix (N, n_coarse) of their nonzero entries (32-bit
+    indices: the products of the labels run faster)."""
     cols, vals = np.asarray(P.cols), np.asarray(P.vals)
     nz = vals > 0
     indptr = np.concatenate([[0], np.cumsum(np.sum(nz, axis=1))])
-    return sparse.csr_array((vals[nz], cols[nz], indptr), shape=(len(cols), n_coarse))
+    index = np.int32 if max(indptr[-1], n_coarse) < 2**31 else np.int64
+    return sparse.csr_array((vals[nz], cols[nz].astype(index), indptr.astype(index)),
+                            shape=(len(cols), n_coarse))
 
 
 SHARPEN = 0.15
@@ -138,70 +144,112 @@ SHARPEN = 0.15
 
 def _sharpened(M: sparse.csr_array, d1: float) -> sparse.csr_array:
     """Rows of memberships (summing to 1) sharpened: entries below d1 → 0 (a row keeps its
-    largest), above 1 − d1 → 1, each row renormalised to sum 1. Empty rows stay empty."""
+    largest), rows renormalised to sum 1 — which takes an entry above 1 − d1 to 1, the others
+    being below d1. Empty rows stay empty."""
     counts = np.diff(M.indptr)
-    rows = np.repeat(np.arange(len(counts)), counts)
     full = counts > 0
     top = np.zeros(len(counts), M.data.dtype)
     top[full] = np.maximum.reduceat(M.data, M.indptr[:-1][full])
-    keep = (M.data >= d1) | (M.data >= top[rows])
-    data = np.where(M.data > 1 - d1, 1.0, M.data)[keep].astype(M.data.dtype)
-    rows = rows[keep]
-    total = np.bincount(rows, data, minlength=len(counts))
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(counts)))])
-    return sparse.csr_array((data / total[rows], M.indices[keep], indptr), shape=M.shape)
+    keep = M.data >= np.repeat(np.minimum(top, d1), counts)
+    data, indices = M.data[keep], M.indices[keep]
+    indptr = np.concatenate([[0], np.cumsum(keep, dtype=M.indptr.dtype)])[M.indptr]
+    kept = np.diff(indptr)
+    total = np.ones(len(counts), data.dtype)
+    total[full] = np.add.reduceat(data, indptr[:-1][full])
+    return sparse.csr_array((data / np.repeat(total, kept), indices, indptr), shape=M.shape)
 
 
 def _strongest(M: sparse.csr_array) -> np.ndarray:
     """Each (nonempty) row's column of its largest entry, the lowest column of equals."""
-    rows = np.repeat(np.arange(M.shape[0]), np.diff(M.indptr))
+    counts = np.diff(M.indptr)
     top = np.maximum.reduceat(M.data, M.indptr[:-1])
-    return np.minimum.reduceat(np.where(M.data == top[rows], M.indices, M.shape[1]),
-                               M.indptr[:-1]).astype(np.int32)
+    return np.minimum.reduceat(np.where(M.data == np.repeat(top, counts), M.indices,
+                                        M.shape[1]), M.indptr[:-1]).astype(np.int32)
+
+
+class _Walk:
+    """Some voxels' sharpened memberships at the current level: ``hard`` (n,) the node of
+    those whose membership is a single 1, else −1; ``soft`` the others' rows (CSR), at
+    positions ``soft_at``."""
+
+    def __init__(self, voxels: np.ndarray, n_rows: int, carry_hard: bool):
+        """``carry_hard`` False (a few voxels): every row is kept, none needs S."""
+        n = len(voxels)
+        self.hard = voxels.astype(np.int32) if carry_hard else np.full(n, -1, np.int32)
+        self.soft_at = np.zeros(0, np.int64) if carry_hard else np.arange(n)
+        self.soft = None if carry_hard else sparse.csr_array(
+            (np.ones(n), voxels, np.arange(n + 1)), shape=(n, n_rows))
+
+    def step(self, P: sparse.csr_array, S: sparse.csr_array, lead: np.ndarray,
+             single: np.ndarray, d1: float) -> None:
+        """Up one level: P its interpolation, S = sharpen(P) (None: no voxel is carried
+        hard), ``lead`` and ``single`` each node's strongest aggregate and whether its row of
+        S is that one alone."""
+        hard = self.hard
+        if self.soft is not None:
+            self.soft = _sharpened(self.soft @ P, d1)
+        if S is None:
+            return
+        h = np.nonzero(hard >= 0)[0]
+        go = h[~single[hard[h]]]  # wholly in a node that splits
+        rows = S[hard[go]]
+        hard[h] = lead[hard[h]]
+        hard[go] = -1
+        soft = rows if self.soft is None else sparse.vstack([self.soft, rows], format="csr")
+        soft_at = np.concatenate([self.soft_at, go])
+        settled = np.diff(soft.indptr) == 1
+        hard[soft_at[settled]] = soft.indices[soft.indptr[:-1][settled]]
+        self.soft, self.soft_at = soft[~settled], soft_at[~settled]
+
+    def labels(self) -> np.ndarray:
+        lab = self.hard.copy()
+        if len(self.soft_at):
+            lab[self.soft_at] = _strongest(self.soft)
+        return lab
+
+
+def _walks(pyramid: Pyramid, voxels, d1: float):
+    """Yield, after each level, the walks of ``voxels`` (flat indices; None: all) in blocks of
+    at most 1 M voxels (the temporaries of a step are a block's) on a thread per core (scipy
+    and numpy release the GIL: 2 cores ≈ 1.9× on 6 M voxels)."""
+    T, H, W = pyramid.shape
+    vox = np.arange(T * H * W) if voxels is None else np.asarray(voxels).ravel()
+    threads = max(1, min(os.cpu_count() or 1, 8, len(vox) // 100_000))
+    n = max(threads, -(-len(vox) // 1_000_000))
+    carry_hard = len(vox) >= 10_000  # else the nodes' rows S would cost more than the voxels
+    rows0 = pyramid.levels[0].P.shape[0] if pyramid.levels else T * H * W
+    walks = [_Walk(b, rows0, carry_hard) for b in np.array_split(vox, n)]
+    S = lead = single = None
+    with ThreadPoolExecutor(threads) as pool:
+        for lv in pyramid.levels:
+            if carry_hard:
+                S = _sharpened(lv.P, d1)  # a node's row: where a voxel wholly in it goes
+                single = np.diff(S.indptr) == 1
+                lead = np.zeros(S.shape[0], np.int32)
+                lead[single] = S.indices[S.indptr[:-1][single]]
+            list(pool.map(partial(_Walk.step, P=lv.P, S=S, lead=lead, single=single, d1=d1),
+                          walks))
+            yield walks, pool
 
 
 def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
     """Yield, for levels s = 1 … n, the hard labels (n_voxels,) int32 of ``voxels`` (flat
     indices into the (T, H, W) volume; default every voxel, in order): the strongest of each
     voxel's sharpened memberships ``sharpen(… sharpen(sharpen(P1) P2) … Ps)`` (§3.1)."""
-    T, H, W = pyramid.shape
-    vox = np.arange(T * H * W) if voxels is None else np.asarray(voxels).ravel()
-    hard = vox.astype(np.int32)  # a voxel whose membership is a single 1: that node; else −1
-    soft_at = np.zeros(0, np.int64)  # the others: their rows of `soft`
-    soft = None
-    for lv in pyramid.levels:
-        S = _sharpened(lv.P, d1)  # a node's row: where a voxel wholly in it goes
-        single = np.diff(S.indptr) == 1
-        lead = np.zeros(S.shape[0], np.int32)
-        lead[single] = S.indices[S.indptr[:-1][single]]
-        if soft is not None:
-            soft = _sharpened(soft @ lv.P, d1)
-        h = np.nonzero(hard >= 0)[0]
-        go = h[~single[hard[h]]]  # wholly in a node that splits
-        rows = S[hard[go]]
-        hard[h] = lead[hard[h]]
-        hard[go] = -1
-        soft = rows if soft is None else sparse.vstack([soft, rows], format="csr")
-        soft_at = np.concatenate([soft_at, go])
-        settled = np.diff(soft.indptr) == 1
-        hard[soft_at[settled]] = soft.indices[soft.indptr[:-1][settled]]
-        soft, soft_at = soft[~settled], soft_at[~settled]
-        lab = hard.copy()
-        if len(soft_at):
-            lab[soft_at] = _strongest(soft)
-        yield lab
+    for walks, pool in _walks(pyramid, voxels, d1):
+        yield np.concatenate(list(pool.map(_Walk.labels, walks)))
 
 
-def labels(pyramid: Pyramid, level: int) -> np.ndarray:
+def labels(pyramid: Pyramid, level: int, d1: float = SHARPEN) -> np.ndarray:
     """Hard labels (T, H, W) int32 of every voxel at ``level`` (0: the voxel index)."""
     if not 0 <= level <= pyramid.n_levels:
         raise InputError(f"`level` must be in [0, {pyramid.n_levels}]; got {level}.")
     T, H, W = pyramid.shape
     if level == 0:
         return np.arange(T * H * W, dtype=np.int32).reshape(T, H, W)
-    for s, lab in enumerate(level_labels(pyramid), 1):
+    for s, (walks, pool) in enumerate(_walks(pyramid, None, d1), 1):
         if s == level:
-            return lab.reshape(T, H, W)
+            return np.concatenate(list(pool.map(_Walk.labels, walks))).reshape(T, H, W)
 
 
 def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
