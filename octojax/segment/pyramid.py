@@ -8,9 +8,10 @@ couplings, internal couplings) and the saliency Γ of every aggregate.
 Labels are hard and top-down, as the method has them: the memberships of the voxels in the
 aggregates of level s are the products ``P1 P2 … Ps``, sharpened after every product (entries
 below d1 = 0.15 → 0, above 1 − d1 → 1, rows renormalised), and a voxel's label is its
-strongest membership. :func:`level_labels` walks the levels once; voxels whose memberships
-are a single 1 (most of them) are carried as one integer, the others as sparse rows. Level
-0's labels are the voxels themselves.
+strongest membership. :func:`level_labels` walks the levels once; voxels whose membership is
+a single 1 are carried as one integer, the others as sparse rows (on the 20 × 480 × 640
+benchmark scene, three quarters of the voxels keep two or more memberships ≥ d1 at every
+level). Level 0's labels are the voxels themselves.
 """
 
 from __future__ import annotations
@@ -68,8 +69,8 @@ class Level:
     aggregate (padded to the level's size) its saliency Γ (padded entries +inf) and volume.
     Kept only when asked, for checks: ``interpolation``, P as the padded rows the kernels
     use; ``graph``, the coarse graph (couplings re-weighted and sparsified, as the next
-    level coarsens it); and
-    ``coarsened``, the graph of level s − 1 the seeds were chosen on."""
+    level coarsens it); and ``coarsened``, the graph of level s − 1 the seeds were chosen
+    on."""
 
     P: sparse.csr_array
     n: int
