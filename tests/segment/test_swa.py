@@ -211,15 +211,9 @@ def test_labels_are_the_sharpened_products_of_P(pyramid):
         sure = np.ptp(np.sort(M, 1)[:, -2:], axis=1) > 1e-9  # no tie for the strongest
         assert np.array_equal(lab[sure], np.argmax(M, 1)[sure])
         assert np.array_equal(labels(pyr, s).reshape(-1), lab)
-        assert np.array_equal(next(iter_at(pyr, some, s)), lab[some])
-    assert np.mean(M.max(1) == 1) > 0.5  # sharpening makes most memberships hard
-
-
-def iter_at(pyr, voxels, level):
-    """The labels of a few voxels at ``level``, walked for those voxels alone."""
-    for s, lab in enumerate(level_labels(pyr, voxels), 1):
-        if s == level:
-            yield lab
+        # walked for those few voxels alone (without the nodes' rows): the same labels
+        assert np.array_equal(list(level_labels(pyr, some))[s - 1], lab[some])
+    assert np.mean(M.max(1) == 1) > 0.5  # at the top, most memberships are a single 1
 
 
 def test_isolated_voxels_become_seeds():
