@@ -366,33 +366,37 @@ def _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, n_valid, n_pairs: 
                  valid, vol, feats, diag, jnp.concatenate([c, c]), dropped)
 
 
-def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: float = 20.0,
-             drop: float = 0.0, alpha_std: float = 0.0, chunk: int = 1 << 21,
-             table: int | None = None) -> tuple[Graph, Float[Array, " Nc"]]:
-    """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut (host
-    function; five jitted steps).
+class GalerkinSums(eqx.Module):
+    """Pᵀ W P summed, before the coarse graph is made of it (:func:`galerkin_sums`): the
+    hash table's keys ``lo, hi`` (S,) (−1: empty) and summed couplings ``weight`` (S,);
+    per aggregate (n_coarse,) ``diag`` (the internal coupling), ``volume``, ``features``
+    (n_coarse, F) and the dropped couplings carried up, ``below``; ``n_real`` the real
+    aggregates."""
 
-    Couplings ``W_c = Pᵀ W P`` of the plain couplings, summed term by term (``w_ij P_iK
-    P_jL``, each undirected edge once) *(no sort: the terms are coalesced in a hash table
-    filled in parallel rounds, as XLA's CPU sort is ~10× slower)*; the off-diagonal goes to
-    edges, the diagonal to ``internal``; ``cut`` (Nc,) = ``Σ_{L≠K} W_KL`` for the saliency.
-    Volumes ``V_K = Σ_i P_iK V_i``, features ``Q_K = Σ_i P_iK V_i Q_i / V_K``. The returned
-    graph's ``weight`` is ``plain · exp(−alpha_intensity |ΔQ_intensity| − alpha_std |Δσ_I|)``
-    (§3.1's re-weighting; σ_I the intensity's standard deviation inside the aggregate)
-    *(ours: applied to the plain product at each level, not compounded over levels —
-    compounded, small differences in mean intensity along a shaded arm cut it into isolated
-    pieces)*, and a coupling weaker than ``drop`` × the strongest of both its ends is dropped
-    *(ours: keeps coarse graphs sparse in 3D, where Galerkin products fill in)*;
-    ``alpha_intensity = alpha_std = drop = 0`` gives Pᵀ W P itself. The dropped couplings
-    are summed per aggregate into ``dropped`` and carried up (``Pᵀ dropped``); ``cut``
-    counts them, so Γ does not fall to 0 for an aggregate whose weak couplings were dropped
-    *(ours: they would be cut, or internal to a coarser aggregate; we count them as cut)*.
+    lo: Int[Array, " S"]
+    hi: Int[Array, " S"]
+    weight: Float[Array, " S"]
+    diag: Float[Array, " Nc"]
+    volume: Float[Array, " Nc"]
+    features: Float[Array, "Nc F"]
+    below: Float[Array, " Nc"]
+    n_real: Int[Array, ""]
 
-    The terms are summed ``chunk`` at a time into one table, so memory follows the number
-    of distinct coarse pairs, not of terms; ``table``: its initial number of slots (by
-    default about twice the fine pairs), doubled until every pair fits.
+
+def galerkin_sums(graph: Graph, P: Interpolation, n_coarse: int, chunk: int = 1 << 21,
+                  table: int | None = None) -> GalerkinSums:
+    """Every term ``w_ij P_iK P_jL`` of the plain couplings' Pᵀ W P (each undirected edge
+    once) summed per coarse pair, and the aggregates' volumes ``V_K = Σ_i P_iK V_i`` and
+    features ``Q_K = Σ_i P_iK V_i Q_i / V_K`` (host function; the first half of
+    :func:`galerkin`, the only one that needs the fine graph and P — the caller can free
+    them before :func:`coarse_graph`).
+
+    *(No sort: the terms are coalesced in a hash table filled in parallel rounds, as XLA's
+    CPU sort is ~10× slower.)* The terms are summed ``chunk`` at a time into one table, so
+    memory follows the number of distinct coarse pairs, not of terms; ``table``: its
+    initial number of slots (by default about twice the fine pairs), doubled until every
+    pair fits.
     """
-    alphas = jnp.asarray([alpha_intensity, alpha_std], graph.weight.dtype)
     n_terms, approx, n_fine = count_terms(graph, P)
     if float(approx) > 2**31 - 2 * chunk:  # term positions are int32
         raise InputError(f"an SWA level has {float(approx):.3g} coupling terms, more than "
@@ -407,22 +411,52 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
         if table is None else table
     vol, feats, below = _coarse_nodes(graph, P, n_coarse)
     while True:
-        filled, placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk, size)
+        (lo, hi, weight, diag), placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk,
+                                                         size)
         if bool(placed):
-            break
+            return GalerkinSums(lo, hi, weight, diag, vol, feats, below, P.n_coarse)
         if size > 4 * n_terms:  # at most a quarter full, yet not placed: cannot happen
             raise RuntimeError(f"Galerkin hash table of {size} slots could not hold the "
                                f"pairs of {n_terms} terms; please report this.")
         size *= 2
-    lo, hi, weight, diag = filled
-    del filled
-    n_used = bucket(int(jnp.sum(lo >= 0)), 1 << 13, fine=True)
-    # the table's keys are rebound to the used pairs' (the table's arrays are freed)
-    (lo, hi, wr, wc, keep, dropped), cut = _coarse_pairs(lo, hi, weight, feats, below, n_coarse,
-                                                         n_used, alphas, drop)
-    del weight
+
+
+def coarse_graph(sums: GalerkinSums, alpha_intensity: float = 20.0, drop: float = 0.0,
+                 alpha_std: float = 0.0) -> tuple[Graph, Float[Array, " Nc"]]:
+    """The coarse graph (padded to the sums' n_coarse nodes) and each aggregate's cut, from
+    :func:`galerkin_sums` (host function; the second half of :func:`galerkin`)."""
+    alphas = jnp.asarray([alpha_intensity, alpha_std], sums.weight.dtype)
+    n_used = bucket(int(jnp.sum(sums.lo >= 0)), 1 << 13, fine=True)
+    (lo, hi, wr, wc, keep, dropped), cut = _coarse_pairs(
+        sums.lo, sums.hi, sums.weight, sums.features, sums.below, sums.diag.shape[0], n_used,
+        alphas, drop)
     n_pairs = bucket(int(jnp.sum(keep)), 1 << 13, fine=True)
-    return _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, P.n_coarse, n_pairs), cut
+    return _compact(lo, hi, wr, wc, keep, dropped, sums.diag, sums.volume, sums.features,
+                    sums.n_real, n_pairs), cut
+
+
+def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: float = 20.0,
+             drop: float = 0.0, alpha_std: float = 0.0, chunk: int = 1 << 21,
+             table: int | None = None) -> tuple[Graph, Float[Array, " Nc"]]:
+    """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut:
+    :func:`galerkin_sums` then :func:`coarse_graph`.
+
+    Couplings ``W_c = Pᵀ W P`` of the plain couplings; the off-diagonal goes to edges, the
+    diagonal to ``internal``; ``cut`` (Nc,) = ``Σ_{L≠K} W_KL`` for the saliency. The
+    returned graph's ``weight`` is ``plain · exp(−alpha_intensity |ΔQ_intensity| −
+    alpha_std |Δσ_I|)`` (§3.1's re-weighting; σ_I the intensity's standard deviation inside
+    the aggregate) *(ours: applied to the plain product at each level, not compounded over
+    levels — compounded, small differences in mean intensity along a shaded arm cut it into
+    isolated pieces)*, and a coupling weaker than ``drop`` × the strongest of both its ends
+    is dropped *(ours: keeps coarse graphs sparse in 3D, where Galerkin products fill in)*;
+    ``alpha_intensity = alpha_std = drop = 0`` gives Pᵀ W P itself. The dropped couplings
+    are summed per aggregate into ``dropped`` and carried up (``Pᵀ dropped``); ``cut``
+    counts them, so Γ does not fall to 0 for an aggregate whose weak couplings were dropped
+    *(ours: they would be cut, or internal to a coarser aggregate; we count them as cut)*.
+    ``chunk``, ``table``: as :func:`galerkin_sums`.
+    """
+    return coarse_graph(galerkin_sums(graph, P, n_coarse, chunk, table), alpha_intensity,
+                        drop, alpha_std)
 
 
 def bucket(n: int, least: int = 8, fine: bool = False) -> int:

@@ -29,7 +29,8 @@ from octojax.errors import InputError
 from octojax.segment.coarsen import (
     Interpolation,
     bucket,
-    galerkin,
+    coarse_graph,
+    galerkin_sums,
     interpolation,
     saliency,
     seed_counts,
@@ -114,14 +115,20 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         # 20×480×640 video). The node counts stay powers of two: the seed rule's tie-break
         # depends on the padded count, so finer padding would change every pyramid.
         P = interpolation(g, seeds, bucket(capacity, 8, fine=True), params.sparsify)
-        coarse, cut = galerkin(g, P, bucket(nc, 1 << 10), params.alpha_intensity, params.drop,
-                               params.alpha_std if s >= params.std_from else 0.0)
+        sums = galerkin_sums(g, P, bucket(nc, 1 << 10))
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
-        # to the host as a sparse matrix of its nonzero entries
-        pyr.levels.append(Level(_on_host(P, coarse.n_nodes), nc, np.asarray(saliency(coarse, cut)),
-                                np.asarray(coarse.volume), *((P, coarse, g) if keep_graphs
-                                                             else ())))
-        del P, cut
+        # to the host as a sparse matrix of its nonzero entries, and P and the fine graph
+        # are freed before the coarse graph is made
+        host_P, kept = _on_host(P, sums.diag.shape[0]), (P, g) if keep_graphs else ()
+        del P
+        g = None
+        coarse, cut = coarse_graph(sums, params.alpha_intensity, params.drop,
+                                   params.alpha_std if s >= params.std_from else 0.0)
+        del sums
+        pyr.levels.append(Level(host_P, nc, np.asarray(saliency(coarse, cut)),
+                                np.asarray(coarse.volume),
+                                *((kept[0], coarse, kept[1]) if keep_graphs else ())))
+        del host_P, kept, cut
         if progress is not None:
             progress("SWA levels", s, params.max_levels)
         g, n = coarse, nc
