@@ -30,7 +30,9 @@ mean per 50 frames, the missed (false negative) and extra (false positive) area 
 of the true area, and the seconds.
 
 ``cost``: each size (T, H, W) of the reach scene's view 0, segmented at scale 1 in a fresh
-process: wall seconds (compile included, then warm), peak resident memory, µs per voxel.
+process: wall seconds (compile included, then warm), µs per voxel, peak resident memory
+after the first run and after both (the second run's peak is higher by memory the
+allocator kept from the first).
 Up to ``--window`` frames (default 20, :class:`SegmentationParams`' own) make one window;
 longer videos are segmented in windows of that many frames overlapping by 4, as
 :func:`segment_video` does by default, so memory stays that of one window.
@@ -172,18 +174,20 @@ def _cost_one(T, H, W, window):
     del sc  # the peak measured is the segmentation's (with Python and JAX loaded)
     params = SegmentationParams(scale=1.0, window=0 if T <= window else window,
                                 swa=SWAParams())
-    times = []
+    times, peaks = [], []
     for _ in range(2):
         t0 = time.perf_counter()
         segment_video(video, click, "auto", params)
         times.append(time.perf_counter() - t0)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # GiB (Linux: KiB)
-    print(json.dumps({"cold_s": times[0], "warm_s": times[1], "peak_gib": peak}))
+        peaks.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)  # GiB
+    print(json.dumps({"cold_s": times[0], "warm_s": times[1], "first_gib": peaks[0],
+                      "peak_gib": peaks[1]}))
 
 
 def cost(args):
     print("\nSWA pyramid + silhouette, scale 1 (medium scene, view 0)")
-    print("T×H×W | windows | voxels | cold s | warm s | warm µs/voxel | peak GiB")
+    print("T×H×W | windows | voxels | cold s | warm s | warm µs/voxel | peak GiB, first run "
+          "| peak GiB, both runs")
     for size in args.sizes:
         T, H, W = (int(v) for v in size.split("x"))
         run = subprocess.run([sys.executable, __file__, "_cost_one", size, str(args.window)],
@@ -195,7 +199,8 @@ def cost(args):
         n = T * H * W
         spans = f"{T} frames" if T <= args.window else f"{args.window} frames, overlap 4"
         print(f"{size} | {spans} | {n:,} | {r['cold_s']:.1f} | {r['warm_s']:.1f} | "
-              f"{r['warm_s'] / n * 1e6:.1f} | {r['peak_gib']:.2f}", flush=True)
+              f"{r['warm_s'] / n * 1e6:.1f} | {r['first_gib']:.2f} | {r['peak_gib']:.2f}",
+              flush=True)
 
 
 def main():

@@ -177,12 +177,10 @@ def _mix(x):
 
 class _Table(eqx.Module):
     """An open-addressing hash table of undirected coarse pairs (K < L): ``lo, hi`` (S,) the
-    keys (−1: empty), ``owner`` (S,) the claimant that won each slot, ``weight`` (S,) the
-    summed terms."""
+    keys (−1: empty) and ``weight`` (S,) the summed terms."""
 
     lo: Int[Array, " S"]
     hi: Int[Array, " S"]
-    owner: Int[Array, " S"]
     weight: Float[Array, " S"]
 
 
@@ -190,26 +188,26 @@ def _probe_rounds(table: _Table, a, b, h, done, stop: int, max_rounds: int):
     """Linear-probing rounds for the pairs ``(a, b)`` (first probe ``h``; ``done`` rows
     skip) until at most ``stop`` are left, or after ``max_rounds``: each pair claims its
     probe slot if empty (the lowest row wins and writes its key) and is placed once the slot
-    holds its key. A slot is claimed once, ever, so ``owner`` needs no reset. Returns the
-    table, each pair's probe offset, and which pairs are placed."""
+    holds its key. The claim is a minimum into the empty slot's ``hi`` of ``row − n − 1``
+    (below −1, the empty mark, and overwritten by the winner's key in the same round).
+    Returns the table, each pair's probe offset, and which pairs are placed."""
     size, n = table.lo.shape[0], a.shape[0]
-    ids = jnp.arange(n, dtype=jnp.int32)
+    claimant = jnp.arange(n, dtype=jnp.int32) - n - 1
 
     def body(state):
-        lo, hi, owner, probe, done, k = state
+        lo, hi, probe, done, k = state
         p = (h + probe) % size
         claim = ~done & (lo[p] < 0)
-        owner = owner.at[jnp.where(claim, p, size)].min(ids, mode="drop")
-        win = jnp.where(claim & (owner[p] == ids), p, size)
+        hi = hi.at[jnp.where(claim, p, size)].min(claimant, mode="drop")
+        win = jnp.where(claim & (hi[p] == claimant), p, size)
         lo, hi = lo.at[win].set(a, mode="drop"), hi.at[win].set(b, mode="drop")
         done = done | ((lo[p] == a) & (hi[p] == b))
-        return lo, hi, owner, jnp.where(done, probe, probe + 1), done, k + 1
+        return lo, hi, jnp.where(done, probe, probe + 1), done, k + 1
 
-    lo, hi, owner, probe, done, _ = lax.while_loop(
-        lambda s: (jnp.sum(~s[4]) > stop) & (s[5] < max_rounds), body,
-        (table.lo, table.hi, table.owner, jnp.zeros(a.shape, jnp.int32), done,
-         jnp.zeros((), jnp.int32)))
-    return _Table(lo, hi, owner, table.weight), probe, done
+    lo, hi, probe, done, _ = lax.while_loop(
+        lambda s: (jnp.sum(~s[3]) > stop) & (s[4] < max_rounds), body,
+        (table.lo, table.hi, jnp.zeros(a.shape, jnp.int32), done, jnp.zeros((), jnp.int32)))
+    return _Table(lo, hi, table.weight), probe, done
 
 
 def _insert(table: _Table, a, b, v, active, n_rows):
@@ -285,8 +283,7 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
         return table, diag, placed & fits
 
     empty = jnp.full((size,), -1, jnp.int32)
-    table = _Table(empty, empty, jnp.full((size,), jnp.iinfo(jnp.int32).max, jnp.int32),
-                   jnp.zeros((size,), w.dtype))
+    table = _Table(empty, empty, jnp.zeros((size,), w.dtype))
     table, diag, placed = lax.fori_loop(
         0, n_chunks, one_chunk, (table, jnp.zeros((n_coarse,), w.dtype), jnp.array(True)))
     return (table.lo, table.hi, table.weight, diag), placed

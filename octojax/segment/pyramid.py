@@ -21,6 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from scipy import sparse
@@ -115,6 +116,8 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         # 20×480×640 video). The node counts stay powers of two: the seed rule's tie-break
         # depends on the padded count, so finer padding would change every pyramid.
         P = interpolation(g, seeds, bucket(capacity, 8, fine=True), params.sparsify)
+        if not keep_graphs:  # the re-weighted couplings chose the seeds and P: not needed now
+            g = eqx.tree_at(lambda t: t.weight, g, jnp.zeros((0,), g.weight.dtype))
         sums = galerkin_sums(g, P, bucket(nc, 1 << 10))
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
         # to the host as a sparse matrix of its nonzero entries, and P and the fine graph
