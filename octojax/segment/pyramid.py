@@ -122,16 +122,15 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
         # to the host as a sparse matrix of its nonzero entries, and P and the fine graph
         # are freed before the coarse graph is made
-        host_P, kept = _on_host(P, sums.diag.shape[0]), (P, g) if keep_graphs else ()
-        del P
-        g = None
+        host_P = _on_host(P, sums.diag.shape[0])
+        checks = {"interpolation": P, "coarsened": g} if keep_graphs else {}
+        P = g = None
         coarse, cut = coarse_graph(sums, params.alpha_intensity, params.drop,
                                    params.alpha_std if s >= params.std_from else 0.0)
         del sums
         pyr.levels.append(Level(host_P, nc, np.asarray(saliency(coarse, cut)),
-                                np.asarray(coarse.volume),
-                                *((kept[0], coarse, kept[1]) if keep_graphs else ())))
-        del host_P, kept, cut
+                                np.asarray(coarse.volume), **checks,
+                                graph=coarse if keep_graphs else None))
         if progress is not None:
             progress("SWA levels", s, params.max_levels)
         g, n = coarse, nc
