@@ -118,11 +118,12 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         P = interpolation(g, seeds, bucket(capacity, 8, fine=True), params.sparsify)
         if not keep_graphs:  # the re-weighted couplings chose the seeds and P: not needed now
             g = eqx.tree_at(lambda t: t.weight, g, jnp.zeros((0,), g.weight.dtype))
-        sums = galerkin_sums(g, P, bucket(nc, 1 << 10))
+        n_coarse = bucket(nc, 1 << 10)
+        sums = galerkin_sums(g, P, n_coarse)
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
         # to the host as a sparse matrix of its nonzero entries, and P and the fine graph
         # are freed before the coarse graph is made
-        host_P = _on_host(P, sums.diag.shape[0])
+        host_P = _on_host(P, n_coarse)
         checks = {"interpolation": P, "coarsened": g} if keep_graphs else {}
         P = g = None
         coarse, cut = coarse_graph(sums, params.alpha_intensity, params.drop,
