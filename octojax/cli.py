@@ -161,14 +161,37 @@ def cmd_annotate(args) -> int:
         print(f"  {view.name}: {url}", flush=True)
     if args.browser:
         webbrowser.open(server.view_urls()[0])
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
+    _serve_until_stopped(server)
     print("octojax annotate: stopped; " + ("the config holds the saved annotations" if
                                             server.saved.is_set() else "nothing was saved"),
           flush=True)
     return 0
+
+
+def _serve_until_stopped(server) -> None:
+    """Serve until Ctrl-C (SIGINT) or SIGTERM. The server runs in a thread; the main thread
+    waits on a pipe the signal writes into (``signal.set_wakeup_fd``) from whichever thread
+    the kernel hands it to, so the stop never depends on KeyboardInterrupt reaching the main
+    thread's select loop (a stop once hung there under load)."""
+    import select
+    import signal
+    import socket
+
+    wake, wake_in = socket.socketpair()
+    wake_in.setblocking(False)
+    stops = (signal.SIGINT, signal.SIGTERM)
+    before = {sig: signal.signal(sig, lambda *_: None) for sig in stops}
+    previous = signal.set_wakeup_fd(wake_in.fileno(), warn_on_full_buffer=False)
+    server.start()
+    try:
+        select.select([wake], [], [])
+    finally:
+        server.stop()
+        signal.set_wakeup_fd(previous)
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+        wake.close()
+        wake_in.close()
 
 
 def cmd_report(args) -> int:

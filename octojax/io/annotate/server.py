@@ -45,8 +45,8 @@ def _page(name: str) -> bytes:
 class AnnotationServer:
     """Serves one :class:`AnnotationSession` on 127.0.0.1 (``port=0``: a free port).
 
-    ``serve_forever()`` blocks (the CLI); ``start()`` serves from a background thread and
-    ``stop()`` ends it (tests). ``log`` receives every message the terminal should see.
+    ``start()`` serves from a background thread and ``stop()`` ends it, waiting for the
+    requests in flight. ``log`` receives every message the terminal should see.
     """
 
     def __init__(self, session: AnnotationSession, port: int = 0, log=None):
@@ -68,12 +68,6 @@ class AnnotationServer:
 
     def view_urls(self) -> list[str]:
         return [f"{self.url}/view/{v}" for v in range(len(self.session.views))]
-
-    def serve_forever(self) -> None:
-        try:
-            self.httpd.serve_forever()
-        finally:
-            self.httpd.server_close()
 
     def start(self) -> AnnotationServer:
         self._thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
