@@ -102,6 +102,9 @@ def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpo
     entries come first (slots ``0 … nnz − 1``), padding after.
     """
     N, E = graph.n_nodes, graph.src.shape[0]
+    if N * (m + 1) >= 2**31:  # P's entries are indexed in int32
+        raise InputError(f"an SWA level of {N} nodes is too large for this implementation: "
+                         "segment in shorter time windows (`window`) or at a smaller `scale`.")
     src, dst, w = graph.src, graph.dst, graph.weight
     coarse_index = jnp.where(seeds, jnp.cumsum(seeds) - 1, -1).astype(jnp.int32)
     use = seeds[dst] & ~seeds[src] & (w > 0) & graph.valid[src]
@@ -119,9 +122,12 @@ def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpo
         lambda s: jnp.any(s[1]) & (s[2] < m),
         lambda s: (*take_first(s[2], s[:2]), s[2] + 1),
         (jnp.full((E,), m, jnp.int32), use, jnp.zeros((), jnp.int32)))
-    cols = jnp.zeros((N, m + 1), jnp.int32).at[src, rank].set(coarse_index[dst])
-    vals = jnp.zeros((N, m + 1), w.dtype).at[src, rank].set(jnp.where(use, w, 0.0))
-    cols, vals = cols[:, :m], vals[:, :m]
+    # flat scatters (no (E, 2) index array: it bounded level 2's peak memory); unused edges
+    # are dropped
+    flat = jnp.where(rank < m, src * m + rank, N * m)
+    cols = jnp.zeros((N * m,), jnp.int32).at[flat].set(coarse_index[dst], mode="drop")
+    vals = jnp.zeros((N * m,), w.dtype).at[flat].set(w, mode="drop")
+    cols, vals = cols.reshape(N, m), vals.reshape(N, m)
     vals = vals / jnp.maximum(jnp.sum(vals, axis=1, keepdims=True), _TINY)
     if sparsify:
         small = (vals > 0) & (vals < 0.1)
@@ -140,11 +146,11 @@ def _left_align(cols, vals):
     """Move each row's nonzero entries to its first slots, keeping their order."""
     N, m = cols.shape
     keep = vals > 0
-    pos = jnp.where(keep, jnp.cumsum(keep, axis=1) - 1, m)
-    rows = jnp.broadcast_to(jnp.arange(N)[:, None], (N, m))
-    cols = jnp.zeros((N, m + 1), cols.dtype).at[rows, pos].set(cols)[:, :m]
-    vals = jnp.zeros((N, m + 1), vals.dtype).at[rows, pos].set(vals)[:, :m]
-    return cols, vals
+    flat = jnp.where(keep, jnp.cumsum(keep, axis=1) - 1 + m * jnp.arange(N)[:, None], N * m)
+    cols, vals = (jnp.zeros((N * m,), x.dtype).at[flat.reshape(-1)].set(x.reshape(-1),
+                                                                        mode="drop")
+                  for x in (cols, vals))
+    return cols.reshape(N, m), vals.reshape(N, m)
 
 
 def _fine_pairs(graph: Graph, P: Interpolation):
@@ -152,13 +158,20 @@ def _fine_pairs(graph: Graph, P: Interpolation):
     for every edge with i < j (the first half of the edges), then every node's internal
     coupling as (i, i, W_ii / 2); count = the terms ``P_iK P_jL`` it makes (nonzero entries
     of row i × row j)."""
-    N, half = graph.n_nodes, graph.src.shape[0] // 2
     nnz = jnp.sum(P.vals > 0, axis=1).astype(jnp.int32)
-    node = jnp.arange(N, dtype=jnp.int32)
-    i = jnp.concatenate([graph.src[:half], node])
-    j = jnp.concatenate([graph.dst[:half], node])
-    w = jnp.concatenate([graph.plain[:half], 0.5 * graph.internal])
+    k = jnp.arange(graph.src.shape[0] // 2 + graph.n_nodes, dtype=jnp.int32)
+    i, j, w = _fine_pair(graph, k)
     return i, j, w, jnp.where(w > 0, nnz[i] * nnz[j], 0), nnz
+
+
+def _fine_pair(graph: Graph, k):
+    """The fine pairs ``k`` (any shape; past the last: w = 0) of :func:`_fine_pairs`, as
+    (i, j, w), gathered from the graph."""
+    half, N = graph.src.shape[0] // 2, graph.n_nodes
+    edge, e, node = k < half, jnp.minimum(k, half - 1), jnp.clip(k - half, 0, N - 1)
+    return (jnp.where(edge, graph.src[e], node), jnp.where(edge, graph.dst[e], node),
+            jnp.where(edge, graph.plain[e],
+                      jnp.where(k < half + N, 0.5 * graph.internal[node], 0.0)))
 
 
 @jax.jit
@@ -244,16 +257,17 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     :func:`count_terms`): the diagonal summed per aggregate, the off-diagonal per
     undirected pair (K < L) in a hash table of ``size`` slots. Returns the table's keys
     (−1: empty) and sums, the diagonal, and whether the table held every pair."""
-    i, j, w, count, nnz = _fine_pairs(graph, P)
+    count, nnz = _fine_pairs(graph, P)[3:]
     # the pairs with terms, first: one chunk's terms then lie within chunk + 1 consecutive
-    # pairs (padded with empty ones past the end, to slice them)
-    m0 = i.shape[0]
+    # pairs (padded with empty ones past the end, to slice them). Kept: each slot's pair
+    # (m0: none) and its first term; a chunk gathers its pairs from the graph (copies of
+    # the fine pairs' ends and couplings would bound level 2's peak memory)
+    m0 = count.shape[0]
     n = m0 + chunk + 1
     pos = jnp.where(count > 0, jnp.cumsum(count > 0) - 1, n)
-    # each slot's pair (m0: none), and the pairs gathered from it: no scattered copies
-    at = jnp.full((n,), m0, jnp.int32).at[pos].set(jnp.arange(m0, dtype=jnp.int32),
-                                                   mode="drop")
-    i, j, w, count = (x.at[at].get(mode="fill", fill_value=0) for x in (i, j, w, count))
+    pair = jnp.full((n,), m0, jnp.int32).at[pos].set(jnp.arange(m0, dtype=jnp.int32),
+                                                     mode="drop")
+    count = count.at[pair].get(mode="fill", fill_value=0)
     start = jnp.cumsum(count) - count
     total = jnp.sum(count)
     t = jnp.arange(chunk, dtype=start.dtype)
@@ -262,8 +276,9 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
         table, diag, placed = state
         t0 = c * chunk
         first = jnp.searchsorted(start, t0, side="right") - 1  # the pair holding term t0
-        ci, cj, cw, cn, cs = (lax.dynamic_slice_in_dim(x, first, chunk + 1)
-                              for x in (i, j, w, count, start))
+        cp, cs = (lax.dynamic_slice_in_dim(x, first, chunk + 1) for x in (pair, start))
+        ci, cj, cw = _fine_pair(graph, cp)
+        cn = jnp.where(cw > 0, nnz[ci] * nnz[cj], 0)
         # term t0 + t belongs to the chunk's pair whose first term is the last start ≤ it
         at = jnp.where(cn > 0, jnp.maximum(cs - t0, 0), chunk)
         e = lax.cummax(jnp.zeros((chunk,), jnp.int32).at[at].max(
@@ -283,9 +298,10 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
         return table, diag, placed & fits
 
     empty = jnp.full((size,), -1, jnp.int32)
-    table = _Table(empty, empty, jnp.zeros((size,), w.dtype))
+    table = _Table(empty, empty, jnp.zeros((size,), graph.plain.dtype))
     table, diag, placed = lax.fori_loop(
-        0, n_chunks, one_chunk, (table, jnp.zeros((n_coarse,), w.dtype), jnp.array(True)))
+        0, n_chunks, one_chunk,
+        (table, jnp.zeros((n_coarse,), graph.plain.dtype), jnp.array(True)))
     return (table.lo, table.hi, table.weight, diag), placed
 
 

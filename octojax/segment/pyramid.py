@@ -16,6 +16,7 @@ level). Level 0's labels are the voxels themselves.
 
 from __future__ import annotations
 
+import ctypes
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -110,6 +111,7 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
     for s in range(1, params.max_levels + 1):
         seeds = select_seeds(g, params.beta)
         nc, capacity = seed_counts(g, seeds)
+        _release_freed_memory()
         if nc <= 1 or nc > params.min_shrink * n:
             break
         # P's row capacity in fine buckets (≤ 25 % padding; 12, not 16, at levels 2–3 of a
@@ -126,6 +128,7 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         host_P = _on_host(P, n_coarse)
         checks = {"interpolation": P, "coarsened": g} if keep_graphs else {}
         P = g = None
+        _release_freed_memory()
         coarse, cut = coarse_graph(sums, params.alpha_intensity, params.drop,
                                    params.alpha_std if s >= params.std_from else 0.0)
         del sums
@@ -134,8 +137,24 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
                                 graph=coarse if keep_graphs else None))
         if progress is not None:
             progress("SWA levels", s, params.max_levels)
-        g, n = coarse, nc
+        # ``g`` is now the only reference to the level's graph (the next level frees it)
+        g, n, coarse, cut = coarse, nc, None, None
     return pyr
+
+
+def _release_freed_memory() -> None:
+    """Give the memory freed since the last call back to the system (glibc's
+    ``malloc_trim``; elsewhere nothing). The allocator keeps freed blocks below its mmap
+    threshold (up to 32 MiB) in the heap, where the next level's large arrays cannot use
+    them: on a 20 × 480 × 640 video they held 0.4 GiB at level 2's peak."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
+try:
+    _MALLOC_TRIM = ctypes.CDLL(None).malloc_trim
+except (AttributeError, OSError):  # not glibc
+    _MALLOC_TRIM = None
 
 
 def _on_host(P: Interpolation, n_coarse: int) -> sparse.csr_array:

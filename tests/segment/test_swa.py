@@ -94,12 +94,15 @@ def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
 
 @pytest.mark.parametrize("level", [0, 1])
 def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level):
-    # many chunks of a few terms, a table far too small at first (doubled until it fits)
+    # many chunks of a few terms, a table of half the coarse pairs at first (too small:
+    # doubled until it fits; each size compiles once, so not smaller)
     pyr, _, _ = pyramid
     lv = pyr.levels[level]
     args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
     whole, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
-    parts, cut2 = galerkin(*args, alpha_intensity=0.0, drop=0.0, chunk=64, table=8)
+    pairs = np.count_nonzero(np.asarray(whole.plain)) // 2
+    parts, cut2 = galerkin(*args, alpha_intensity=0.0, drop=0.0, chunk=64,
+                           table=max(int(pairs) // 2, 8))
     assert np.allclose(dense_weights(parts, plain=True), dense_weights(whole, plain=True),
                        atol=1e-12)
     assert np.allclose(np.asarray(cut2), np.asarray(cut), atol=1e-12)
