@@ -44,6 +44,25 @@ class Interpolation(eqx.Module):
     n_coarse: Int[Array, ""]
 
 
+def _prefix(x, op=jnp.add, block: int = 16):
+    """Inclusive prefix sums (``op`` jnp.add) or maxima (jnp.maximum) of a 1-D integer or
+    bool array (bool: counted as int32): along blocks of ``block`` entries, then over the
+    blocks' last entries (recursively), combined. *(XLA's CPU cumsum and cummax scan the
+    whole array in about log2(n) passes; in blocks they ran 1.8–2.6× faster on 2–50 M
+    entries. Integers: the same result.)*"""
+    x = x.astype(jnp.int32) if x.dtype == jnp.bool_ else x
+    n = x.shape[0]
+    ident = 0 if op is jnp.add else jnp.iinfo(x.dtype).min
+    m = -(-n // block)
+    xb = jnp.pad(x, (0, m * block - n), constant_values=ident).reshape(m, block)
+    within = jnp.cumsum(xb, axis=1, dtype=x.dtype) if op is jnp.add else lax.cummax(xb, 1)
+    if m > 1:
+        before = jnp.concatenate([jnp.full((1,), ident, x.dtype),
+                                  _prefix(within[:, -1], op, block)[:-1]])
+        within = op(within, before[:, None])
+    return within.reshape(-1)[:n]
+
+
 def _tiebreak(n: int, dtype):
     """A deterministic pseudo-random number in [0, 1) per node (a hash of its index)."""
     i = jnp.arange(n, dtype=jnp.uint32)
@@ -106,7 +125,7 @@ def interpolation(graph: Graph, seeds, m: int, sparsify: bool = True) -> Interpo
         raise InputError(f"an SWA level of {N} nodes is too large for this implementation: "
                          "segment in shorter time windows (`window`) or at a smaller `scale`.")
     src, dst, w = graph.src, graph.dst, graph.weight
-    coarse_index = jnp.where(seeds, jnp.cumsum(seeds) - 1, -1).astype(jnp.int32)
+    coarse_index = jnp.where(seeds, _prefix(seeds) - 1, -1).astype(jnp.int32)
     use = seeds[dst] & ~seeds[src] & (w > 0) & graph.valid[src]
     # each used edge's rank within its row: m rounds, each taking every row's lowest free edge
     # (no sort: XLA's CPU sort is ~10× slower than these segment reductions)
@@ -227,24 +246,31 @@ def _insert(table: _Table, a, b, v, active, n_rows):
     """Add the terms ``v`` of the pairs ``(a, b)`` (``a < n_rows``, traced; ``active`` ones)
     into the table, equal pairs into one slot. The first probe of (a, b) lies in a's own
     stretch of the table (``S / n_rows`` slots), so neighbouring aggregates hit nearby
-    memory. Rounds run over all pairs until few are left, then over those few gathered into
-    a short array. Returns the table and whether every active pair found a slot (False: the
-    table is full)."""
+    memory. Rounds run over all pairs until a quarter are left, then over those gathered
+    into an array a quarter as long, and so on down to 1/64 (a round's pairs and their
+    winners are the same as over all pairs: the gathers keep the pairs' order). Returns the
+    table and whether every active pair found a slot (False: the table is full)."""
     size, n = table.lo.shape[0], a.shape[0]
     stride = jnp.maximum(size // jnp.maximum(n_rows, 1), 1).astype(jnp.int32)
     h = (a * stride + (_mix(b) & 0x7FFFFFFF) % stride) % size
-    few = max(n // 16, 8)
-    # full passes while more than `few` are left, then passes over those few; a table too
-    # full for these round limits reports it (the caller grows it)
-    table, probe, done = _probe_rounds(table, a, b, h, ~active, few, 64)
-    pos = jnp.where(~done, jnp.cumsum(~done) - 1, few)
-    idx = jnp.full((few + 1,), n, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32),
-                                                        mode="drop")[:few]
-    ic = jnp.minimum(idx, n - 1)
-    table, p2, done2 = _probe_rounds(table, a[ic], b[ic], (h[ic] + probe[ic]) % size,
-                                     idx == n, 0, 1024)
-    probe = probe.at[idx].add(p2, mode="drop")
-    placed = jnp.all(done2) & (jnp.sum(~done) <= few)
+    # each stage's rounds stop when at most the next stage's length is left (the last, when
+    # none is); a table too full for these round limits reports it (the caller grows it)
+    lengths = [k for k in (n >> 2, n >> 4, n >> 6) if k >= 8]
+    table, probe, done = _probe_rounds(table, a, b, h, ~active, lengths[0] if lengths else 0,
+                                       64 if lengths else 1024)
+    placed = jnp.sum(~done) <= (lengths[0] if lengths else 0)
+    idx = None  # the stage's pairs, as rows of (a, b) (n: none)
+    for k, length in enumerate(lengths):
+        stop = lengths[k + 1] if k + 1 < len(lengths) else 0
+        left = ~done
+        pos = jnp.where(left, _prefix(left) - 1, length)
+        rows = jnp.arange(n, dtype=jnp.int32) if idx is None else idx
+        idx = jnp.full((length + 1,), n, jnp.int32).at[pos].set(rows, mode="drop")[:length]
+        ic = jnp.minimum(idx, n - 1)
+        table, p, done = _probe_rounds(table, a[ic], b[ic], (h[ic] + probe[ic]) % size,
+                                       idx == n, stop, 1024 if stop == 0 else 64)
+        probe = probe.at[idx].add(p, mode="drop")
+        placed = placed & (jnp.sum(~done) <= stop)
     slot = jnp.where(active, (h + probe) % size, size)
     return eqx.tree_at(lambda t: t.weight, table,
                        table.weight.at[slot].add(v, mode="drop")), placed
@@ -264,11 +290,11 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     # the fine pairs' ends and couplings would bound level 2's peak memory)
     m0 = count.shape[0]
     n = m0 + chunk + 1
-    pos = jnp.where(count > 0, jnp.cumsum(count > 0) - 1, n)
+    pos = jnp.where(count > 0, _prefix(count > 0) - 1, n)
     pair = jnp.full((n,), m0, jnp.int32).at[pos].set(jnp.arange(m0, dtype=jnp.int32),
                                                      mode="drop")
     count = count.at[pair].get(mode="fill", fill_value=0)
-    start = jnp.cumsum(count) - count
+    start = _prefix(count) - count
     total = jnp.sum(count)
     t = jnp.arange(chunk, dtype=start.dtype)
 
@@ -281,8 +307,8 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
         cn = jnp.where(cw > 0, nnz[ci] * nnz[cj], 0)
         # term t0 + t belongs to the chunk's pair whose first term is the last start ≤ it
         at = jnp.where(cn > 0, jnp.maximum(cs - t0, 0), chunk)
-        e = lax.cummax(jnp.zeros((chunk,), jnp.int32).at[at].max(
-            jnp.arange(chunk + 1, dtype=jnp.int32), mode="drop"))
+        e = _prefix(jnp.zeros((chunk,), jnp.int32).at[at].max(
+            jnp.arange(chunk + 1, dtype=jnp.int32), mode="drop"), jnp.maximum)
         ok = t0 + t < total
         local = (t0 + t - cs[e]).astype(jnp.int32)
         nj = jnp.maximum(nnz[cj[e]], 1)
@@ -338,7 +364,7 @@ def _coarse_pairs(table_lo, table_hi, table_weight, feats, below, n_coarse: int,
     which pairs stay (``feats``, ``below``: from :func:`_coarse_nodes`). Sums match the
     table's to the bit: the order is kept, and the empty slots only added zeros."""
     taken = table_lo >= 0
-    pos = jnp.where(taken, jnp.cumsum(taken) - 1, n_used)
+    pos = jnp.where(taken, _prefix(taken) - 1, n_used)
     lo, hi, wc = (jnp.zeros((n_used + 1,), x.dtype).at[pos].set(x, mode="drop")[:n_used]
                   for x in (jnp.maximum(table_lo, 0), jnp.maximum(table_hi, 0),
                             jnp.where(taken, table_weight, 0.0)))
@@ -369,7 +395,7 @@ def _contrasts(feats):
 @functools.partial(jax.jit, static_argnames="n_pairs")
 def _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, n_valid, n_pairs: int) -> Graph:
     """The kept pairs of the table as ``n_pairs`` undirected edges, both directions stored."""
-    pos = jnp.where(keep, jnp.cumsum(keep) - 1, n_pairs)
+    pos = jnp.where(keep, _prefix(keep) - 1, n_pairs)
     a = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(lo)[:n_pairs]
     b = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(hi)[:n_pairs]
     u = jnp.zeros((n_pairs + 1,), wr.dtype).at[pos].set(wr)[:n_pairs]
