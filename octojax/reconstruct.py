@@ -125,18 +125,30 @@ def _penalty(smoothing, w):
     return smoothing * jnp.maximum(jnp.sum(w), 1.0) / w.shape[0]
 
 
-def _polyline_distance(points, curve, ok):
-    """Distance (n,) from points (n, 2) to the polyline (m, 2) through its valid points
-    (segments between two valid neighbours); a large value when none is valid."""
-    a, b = curve[:-1], curve[1:]
-    seg_ok = ok[:-1] & ok[1:]
+def _segment_sq_distance(p, a, b):
+    """Squared distance from points p to the segments a → b (broadcast, (..., 2))."""
     ab = b - a
     ab2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-12)
-    ap = points[:, None, :] - a[None]
-    t = jnp.clip(jnp.sum(ap * ab[None], -1) / ab2[None], 0.0, 1.0)
-    d = ap - t[..., None] * ab[None]
-    d2 = jnp.where(seg_ok[None], jnp.sum(d * d, -1), 1e12)
-    return jnp.sqrt(jnp.min(d2, axis=1) + 1e-24)
+    ap = p - a
+    t = jnp.clip(jnp.sum(ap * ab, -1) / ab2, 0.0, 1.0)
+    d = ap - t[..., None] * ab
+    return jnp.sum(d * d, -1)
+
+
+def _polyline_distance(points, curve, ok):
+    """Distance (n,) from points (n, 2) to the polyline (m, 2) through its valid points
+    (segments between two valid neighbours); a large value when none is valid.
+
+    The nearest segment is chosen without derivatives, and only the distance to it is
+    differentiated (as the min's derivative is): a Jacobian then carries (n,) tangents,
+    not (n, m)."""
+    a, b = curve[:-1], curve[1:]
+    seg_ok = ok[:-1] & ok[1:]
+    p0, a0, b0 = (lax.stop_gradient(v) for v in (points, a, b))
+    d2 = jnp.where(seg_ok[None], _segment_sq_distance(p0[:, None], a0[None], b0[None]), 1e12)
+    k = jnp.argmin(d2, axis=1)
+    near = jnp.where(seg_ok[k], _segment_sq_distance(points, a[k], b[k]), 1e12)
+    return jnp.sqrt(near + 1e-24)
 
 
 def _curve_distances(P, X, curves, valid):

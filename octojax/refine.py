@@ -92,14 +92,16 @@ def backbone_residuals(
     frames and invalid points contribute zeros).
     """
     params = ReconstructionParams() if params is None else params
-    return _backbone_residuals(rig, jnp.asarray(curves), jnp.asarray(valid, bool),
-                               traced_floats(params))
+    curves, valid = jnp.asarray(curves), jnp.asarray(valid, bool)
+    # two programs: the reconstruction is the one :func:`reconstruct` compiles (shared)
+    points = _reconstruct(rig, curves, valid, traced_floats(params)).points
+    return _residuals_of(rig, points, curves, valid)
 
 
 @eqx.filter_jit
-def _backbone_residuals(rig, curves, valid, params):
-    b = _reconstruct(rig, curves, valid, params)
-    X = b.points  # (T, n, 3), NaN in failed frames
+def _residuals_of(rig, X, curves, valid):
+    """:func:`backbone_residuals` of the reconstructed backbones X (T, n, 3), NaN in failed
+    frames."""
     frame_ok = jnp.all(jnp.isfinite(X), axis=(-2, -1))
     X = jnp.where(frame_ok[:, None, None], X, 0.0)
     und = _undistorted(rig, curves, valid)  # (V, T, N, 2)

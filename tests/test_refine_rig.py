@@ -81,13 +81,12 @@ def test_residual_gradient_matches_finite_differences():
     rng = np.random.default_rng(1)
     scale = np.concatenate([np.full(c.focal.size, 1.0), np.full(c.rotation.size, 1e-3),
                             np.full(c.translation.size, 0.5)])  # px, rad, mm
-    f = jax.jit(residual)
-    jvp = jax.jit(lambda z, t: jax.jvp(residual, (z,), (t,))[1])
+    jvp = jax.jit(lambda z, t: jax.jvp(residual, (z,), (t,)))  # values too: one compilation
     for _ in range(2):
         t = jnp.asarray(rng.normal(size=flat0.size) * scale)
         eps = 1e-6
-        fd = (f(flat0 + eps * t) - f(flat0 - eps * t)) / (2 * eps)
-        an = jvp(flat0, t)
+        fd = (jvp(flat0 + eps * t, t)[0] - jvp(flat0 - eps * t, t)[0]) / (2 * eps)
+        an = jvp(flat0, t)[1]
         assert np.all(np.isfinite(np.asarray(an)))
         assert float(jnp.linalg.norm(an - fd)) <= 1e-3 * float(jnp.linalg.norm(fd)) + 1e-6
 

@@ -5,10 +5,11 @@
 - :func:`refine_calibration`: bundle adjustment of V cameras (and optionally the 3D points)
   from 2D observations, with a robust loss and the gauge fixed.
 
-Both optimise a PyTree of camera fields (no flat parameter vector) with
-``optimistix.least_squares`` and ``LevenbergMarquardt``. Parameters are scaled inside the
-residual (focal lengths and the principal point by the mean focal length, translations by the
-scene size) so that one damping parameter suits them all.
+Both optimise deltas of the camera fields with ``optimistix.least_squares`` and
+``LevenbergMarquardt`` (the bundle adjustment as one flat vector, its Jacobian built once per
+step by forward mode: :func:`_with_jacobian`). Parameters are scaled inside the residual
+(focal lengths and the principal point by the mean focal length, translations by the scene
+size) so that one damping parameter suits them all.
 
 Extending the residuals: :func:`refine_calibration` takes ``extra_residuals(cameras, points)``
 returning a PyTree of additional residuals (e.g. backbone-curve terms from the reconstruction);
@@ -279,6 +280,33 @@ def refine_calibration(
     )
 
 
+def _value_and_jacobian(fn, z):
+    """fn(z) (R,) and its Jacobian (R, Z) by forward mode: one vmapped jvp."""
+    basis = jnp.eye(z.shape[0], dtype=z.dtype)
+    return jax.vmap(lambda t: jax.jvp(fn, (z,), (t,)), out_axes=(None, -1))(basis)
+
+
+def _with_jacobian(fn):
+    """``fn(z, args)`` for optimistix from fn(z), whose linearisation is its Jacobian matrix.
+
+    optimistix linearises the residual and applies the linear map many ways per step
+    (batched to a matrix for the QR solve, transposed for the gradient, plain for the
+    predicted reduction): each is a copy of the residual's derivative in the compiled
+    program, costly when the residual is a reconstruction. Here the Jacobian is built once
+    per step (forward mode) and every use is a product with it.
+    """
+    @jax.custom_jvp
+    def f(z):
+        return fn(z)
+
+    @f.defjvp
+    def _jvp(primals, tangents):
+        r, J = _value_and_jacobian(fn, primals[0])
+        return r, J @ tangents[0]
+
+    return lambda z, _args: f(z)
+
+
 @eqx.filter_jit
 def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distortion, loss,
                    loss_scale, extra_residuals, max_steps, rtol, atol, throw, jacobian_scaling,
@@ -328,25 +356,24 @@ def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distorti
             return r
         return r, extra_residuals(cams, X)
 
+    flat0, unravel = ravel_pytree(y0)
+
+    def flat_residuals(z):
+        return ravel_pytree(residuals(unravel(z), None))[0]
+
+    D = 1.0
     if jacobian_scaling:
         # Marquardt's scaling, fixed at the start: every parameter in the unit that gives its
         # column of the initial Jacobian unit norm. LM damps all directions alike, so without
         # it a long, badly scaled valley (free points against cameras, focal length against
         # distance) takes many steps. Numerically zero columns (held by the gauge) keep theirs.
-        flat0, unravel = ravel_pytree(y0)
-        col = jnp.linalg.norm(jax.jacfwd(lambda z: ravel_pytree(residuals(unravel(z), None))[0])(
-            flat0), axis=0)
+        col = jnp.linalg.norm(_value_and_jacobian(flat_residuals, flat0)[1], axis=0)
         D = jnp.where(col > 1e-9 * jnp.max(col), 1.0 / jnp.where(col > 0, col, 1.0), 1.0)
-        sol = optx.least_squares(
-            lambda z, args: residuals(unravel(D * z), args),
-            optx.LevenbergMarquardt(rtol=rtol, atol=atol), jnp.zeros_like(flat0),
-            max_steps=max_steps, throw=throw)
-        value = unravel(D * sol.value)
-    else:
-        sol = optx.least_squares(
-            residuals, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0,
-            max_steps=max_steps, throw=throw)
-        value = sol.value
+    sol = optx.least_squares(
+        _with_jacobian(lambda z: flat_residuals(D * z)),
+        optx.LevenbergMarquardt(rtol=rtol, atol=atol), jnp.zeros_like(flat0),
+        max_steps=max_steps, throw=throw)
+    value = unravel(D * sol.value)
     cams, X = build(value)
     r = reprojection(cams, X)
     n_vis = jnp.maximum(jnp.sum(vis, axis=1), 1)  # (an empty sum is 0: rms 0 without points)
