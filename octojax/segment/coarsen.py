@@ -47,11 +47,13 @@ class Interpolation(eqx.Module):
 def _prefix(x, op=jnp.add, block: int = 16):
     """Inclusive prefix sums (``op`` jnp.add) or maxima (jnp.maximum) of a 1-D integer or
     bool array (bool: counted as int32): along blocks of ``block`` entries, then over the
-    blocks' last entries (recursively), combined. *(XLA's CPU cumsum and cummax scan the
-    whole array in about log2(n) passes; in blocks they ran 1.8–2.6× faster on 2–50 M
-    entries. Integers: the same result.)*"""
+    blocks' last entries (recursively, down to 64 k entries), combined. *(XLA's CPU cumsum
+    and cummax scan the whole array in about log2(n) passes; in blocks they ran 1.8–2.6×
+    faster on 2–50 M entries. Integers: the same result.)*"""
     x = x.astype(jnp.int32) if x.dtype == jnp.bool_ else x
     n = x.shape[0]
+    if n <= 1 << 16:  # short: XLA's own (fewer operations to compile)
+        return jnp.cumsum(x, dtype=x.dtype) if op is jnp.add else lax.cummax(x)
     ident = 0 if op is jnp.add else jnp.iinfo(x.dtype).min
     m = -(-n // block)
     xb = jnp.pad(x, (0, m * block - n), constant_values=ident).reshape(m, block)
@@ -172,20 +174,20 @@ def _left_align(cols, vals):
     return cols.reshape(N, m), vals.reshape(N, m)
 
 
-def _fine_pairs(graph: Graph, P: Interpolation):
-    """The fine couplings Galerkin sums over, each undirected edge once: (i, j, w, count)
-    for every edge with i < j (the first half of the edges), then every node's internal
-    coupling as (i, i, W_ii / 2); count = the terms ``P_iK P_jL`` it makes (nonzero entries
-    of row i × row j)."""
+def _pair_terms(graph: Graph, P: Interpolation):
+    """The fine couplings Galerkin sums over (:func:`_fine_pair`): per pair, the terms
+    ``P_iK P_jL`` it makes (nonzero entries of row i × row j; 0 when its coupling is 0),
+    and each row's nonzero count (N,)."""
     nnz = jnp.sum(P.vals > 0, axis=1).astype(jnp.int32)
-    k = jnp.arange(graph.src.shape[0] // 2 + graph.n_nodes, dtype=jnp.int32)
-    i, j, w = _fine_pair(graph, k)
-    return i, j, w, jnp.where(w > 0, nnz[i] * nnz[j], 0), nnz
+    i, j, w = _fine_pair(graph, jnp.arange(graph.src.shape[0] // 2 + graph.n_nodes,
+                                           dtype=jnp.int32))
+    return jnp.where(w > 0, nnz[i] * nnz[j], 0), nnz
 
 
 def _fine_pair(graph: Graph, k):
-    """The fine pairs ``k`` (any shape; past the last: w = 0) of :func:`_fine_pairs`, as
-    (i, j, w), gathered from the graph."""
+    """The fine pairs ``k`` (any shape) as (i, j, w): each undirected edge once, k < E/2
+    (the graph's first half, i < j), then every node's internal coupling as (i, i,
+    W_ii / 2); past the last, w = 0."""
     half, N = graph.src.shape[0] // 2, graph.n_nodes
     edge, e, node = k < half, jnp.minimum(k, half - 1), jnp.clip(k - half, 0, N - 1)
     return (jnp.where(edge, graph.src[e], node), jnp.where(edge, graph.dst[e], node),
@@ -198,7 +200,7 @@ def count_terms(graph: Graph, P: Interpolation):
     """Host helper: the number of nonzero terms ``w_ij P_iK P_jL`` of Pᵀ W P (int32, and
     approximately in floating point, to detect overflow), and of the fine pairs (undirected
     edges and internal couplings) they come from."""
-    count = _fine_pairs(graph, P)[3]
+    count = _pair_terms(graph, P)[0]
     return jnp.sum(count), jnp.sum(count.astype(jnp.float32)), jnp.sum(count > 0)
 
 
@@ -283,7 +285,7 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     :func:`count_terms`): the diagonal summed per aggregate, the off-diagonal per
     undirected pair (K < L) in a hash table of ``size`` slots. Returns the table's keys
     (−1: empty) and sums, the diagonal, and whether the table held every pair."""
-    count, nnz = _fine_pairs(graph, P)[3:]
+    count, nnz = _pair_terms(graph, P)
     # the pairs with terms, first: one chunk's terms then lie within chunk + 1 consecutive
     # pairs (padded with empty ones past the end, to slice them). Kept: each slot's pair
     # (m0: none) and its first term; a chunk gathers its pairs from the graph (copies of
