@@ -244,6 +244,9 @@ def _probe_rounds(table: _Table, a, b, h, done, stop: int, max_rounds: int):
     return _Table(lo, hi, table.weight), probe, done
 
 
+_STAGED = 1 << 20  # pairs per insert from which it probes in stages
+
+
 def _insert(table: _Table, a, b, v, active, n_rows):
     """Add the terms ``v`` of the pairs ``(a, b)`` (``a < n_rows``, traced; ``active`` ones)
     into the table, equal pairs into one slot. The first probe of (a, b) lies in a's own
@@ -256,8 +259,9 @@ def _insert(table: _Table, a, b, v, active, n_rows):
     stride = jnp.maximum(size // jnp.maximum(n_rows, 1), 1).astype(jnp.int32)
     h = (a * stride + (_mix(b) & 0x7FFFFFFF) % stride) % size
     # each stage's rounds stop when at most the next stage's length is left (the last, when
-    # none is); a table too full for these round limits reports it (the caller grows it)
-    lengths = [k for k in (n >> 2, n >> 4, n >> 6) if k >= 8]
+    # none is); a table too full for these round limits reports it (the caller grows it).
+    # Below a million pairs the stages save little and cost ~1.5 s of compiling per level.
+    lengths = [n >> 2, n >> 4, n >> 6] if n >= _STAGED else []
     table, probe, done = _probe_rounds(table, a, b, h, ~active, lengths[0] if lengths else 0,
                                        64 if lengths else 1024)
     placed = jnp.sum(~done) <= (lengths[0] if lengths else 0)
