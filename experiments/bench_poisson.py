@@ -14,8 +14,8 @@ Rows:
 
 1. octojax ``solve_poisson_stack(masks)`` (float32, default ``PoissonParams``: rtol 1e-4,
    which bounds the error by 1e-4 · max U; ``batch="auto"``: ``lax.map`` on CPU, ``vmap`` on
-   GPU/TPU). Masks travel as banded layouts (see ``poisson.BandPlan``), in at most two shapes
-   per orientation. The first call compiles; compile + first run is
+   GPU/TPU). Masks travel as banded layouts (see ``poisson.BandPlan``), in at most three shapes
+   (transposed frames grouped with the others). The first call compiles; compile + first run is
    reported in the note. The ms/frame is the median of ``--repeats`` (≥ 3) warm calls on the
    whole stack (host array in, ``U`` ready on the device), divided by the number of frames.
 2. octojax with ``batch="vmap"`` (skipped with ``--no-extra``).
@@ -172,10 +172,11 @@ def main(argv=None) -> None:
     extent = largest_bbox(flat)
     window = window_shape(extent, params.levels)
     band = 2 ** (params.levels - 1)
-    groups = _poisson._group_plans(flat, band, 2)
-    cells = sum(nb * band * width * len(items) for _, nb, width, items in groups) / nf
-    layout = ", ".join(f"{len(items)}×({nb * band}×{width}{', transposed' if flip else ''})"
-                       for flip, nb, width, items in groups)
+    groups = _poisson._group_plans(flat, band, 3)  # solve_poisson_stack's default
+    cells = sum(nb * band * width * len(items) for nb, width, items in groups) / nf
+    layout = ", ".join(f"{len(items)}×({nb * band}×{width}, "
+                       f"{sum(flip for _, flip, _ in items)} transposed)"
+                       for nb, width, items in groups)
     backend = jax.default_backend()
     dev_label = backend if backend == "cpu" else f"{backend}: {jax.devices()[0].device_kind}"
 

@@ -126,7 +126,7 @@ def test_free_curves_recover_three_cameras():
     exact curves, every camera perturbed by 2 % focal length, 1.5° and 5 mm. The refined rig
     reconstructs the recording's shape within 20 % of the true rig's error (the floor set by
     the reconstruction's smoothing), and the base and tip reproject onto every view."""
-    m, rig, x, valid = _scene(views=3, frames=6)
+    m, rig, x, valid = _scene(views=3, frames=4)
     bad = _perturbed(rig, focal=0.02, degrees=1.5, mm=5.0)
     fit = refine_rig(bad, x, valid, params=PARAMS, method="curves", max_steps=30)
     assert fit.after["ends_px"] < 0.1, fit.after

@@ -472,16 +472,17 @@ def solve_poisson(
 
 
 def solve_poisson_stack(masks, params: PoissonParams | None = None,
-                        batch: str = "auto", max_groups: int = 2) -> PoissonSolution:
+                        batch: str = "auto", max_groups: int = 3) -> PoissonSolution:
     """:func:`solve_poisson` over a stack (..., H, W) of masks (e.g. (V, T, H, W)).
 
     On the host, each frame's mask is cut into a banded layout (:class:`BandPlan`: bands of
     ``2**(levels−1)`` rows, each only as wide as the mask needs, the frame transposed when that
     is smaller): a diagonal or bent arm needs a few times fewer cells than its bounding box.
-    Only these layouts travel to the device. Frames are grouped by orientation and shape (at
-    most ``max_groups`` shapes per orientation, bucketed, merged where that costs the fewest
-    cells); everything runs as one compiled program, which writes each band of the solution
-    straight into the full-frame U. ``batch``: ``"vmap"`` (the frames of a group at once: best
+    Only these layouts travel to the device. Frames are grouped by layout shape, transposed
+    or not (at most ``max_groups`` shapes, bucketed, merged where that costs the fewest cells;
+    each shape is one copy of the solver in the program, ~2.5 s of compiling on a CPU);
+    everything runs as one compiled program, which writes each band of the solution straight
+    into the full-frame U. ``batch``: ``"vmap"`` (the frames of a group at once: best
     on a GPU), ``"map"`` (``lax.map``, one frame after another: best on a CPU, where a batched
     while-loop runs every frame for the slowest one's steps and leaves the caches), or
     ``"auto"`` (vmap on GPU/TPU, map on CPU). Fields of the result have the leading axes of
@@ -503,19 +504,24 @@ def solve_poisson_stack(masks, params: PoissonParams | None = None,
     # Output frame padded to whole bands (and at least one layout wide) so that every band
     # lies inside it: dynamic_update_slice would move a block that sticks out.
     Hp, Wp = -(-H // band) * band, -(-W // band) * band
-    for flip, _, width, _ in groups:
-        Hp, Wp = (max(Hp, width), Wp) if flip else (Hp, max(Wp, width))
+    # per group, which orientations it holds (static: a group of both traces both ways of
+    # writing its bands, so the frame must fit a layout's width either way)
+    kinds = tuple({(False,): 0, (True,): 1}.get(tuple({f for _, f, _ in items}), 2)
+                  for _, _, items in groups)  # 0: plain, 1: transposed, 2: both
+    for (_, width, _), kind in zip(groups, kinds, strict=True):
+        Hp, Wp = (max(Hp, width) if kind else Hp), (Wp if kind == 1 else max(Wp, width))
     arrays = []
-    for flip, nb, width, items in groups:
+    for nb, width, items in groups:
         n = len(items)
         layouts = np.zeros((n, nb * band, width), dtype)
         shifts = np.zeros((n, nb), np.int32)
         offsets = np.zeros((n, nb), np.int32)
         row0, nbands, index = (np.zeros(n, np.int32) for _ in range(3))
+        flips = np.zeros(n, bool)
         cols = np.arange(width)
-        limit = (Hp if flip else Wp) - width
-        for g, (f, plan) in enumerate(items):
+        for g, (f, flip, plan) in enumerate(items):
             mo = flat[f].T if flip else flat[f]
+            limit = (Hp if flip else Wp) - width
             k = len(plan.offsets)
             off = np.clip(plan.offsets, 0, limit)  # still covers the mask (multiples of band)
             off = np.concatenate([off, np.full(nb - k, off[-1])])
@@ -525,20 +531,20 @@ def solve_poisson_stack(masks, params: PoissonParams | None = None,
             layouts[g] = np.where(ok, mo[np.minimum(rr, mo.shape[0] - 1)[:, None],
                                          np.minimum(cc, mo.shape[1] - 1)], 0)
             shifts[g, 1:] = np.diff(off) // band
-            offsets[g], row0[g], nbands[g], index[g] = off, plan.row0, k, f
-        arrays.append((layouts, shifts, offsets, row0, nbands, index))
+            offsets[g], row0[g], nbands[g], index[g], flips[g] = off, plan.row0, k, f, flip
+        arrays.append((layouts, shifts, offsets, row0, nbands, index, flips))
     if batch == "auto":
         batch = "map" if jax.default_backend() == "cpu" else "vmap"
-    flips = tuple(g[0] for g in groups)
     arrays = jax.device_put(tuple(arrays))  # one transfer call (jnp.asarray each is slower)
-    sol = _solve_groups(arrays, flips, params, (len(flat), H, W, Hp, Wp), batch)
+    sol = _solve_groups(arrays, kinds, params, (len(flat), H, W, Hp, Wp), batch)
     return jax.tree.map(lambda x: x.reshape(lead + x.shape[1:]), sol)
 
 
 def _group_plans(flat, band, max_groups):
-    """[(flip, nbands, width, [(frame, BandPlan), …]), …]: each non-empty frame in its
-    cheaper orientation, frames of one orientation merged into at most ``max_groups`` bucketed
-    shapes, greedily where the merge adds the fewest cells."""
+    """[(nbands, width, [(frame, flip, BandPlan), …]), …]: each non-empty frame in its
+    cheaper orientation (``flip``: transposed), frames merged into at most ``max_groups``
+    bucketed layout shapes, greedily where the merge adds the fewest cells. A transposed
+    frame's layout is laid out like any other, so one group holds both orientations."""
     keyed = {}
     for f, m in enumerate(flat):
         m = m if m.dtype == bool else m > 0
@@ -550,37 +556,36 @@ def _group_plans(flat, band, max_groups):
                 options.append((nb * wb, flip, nb, wb * band, plan))
         if options:
             _, flip, nb, width, plan = min(options, key=lambda o: (o[0], o[1]))
-            keyed.setdefault((flip, nb, width), []).append((f, plan))
+            keyed.setdefault((nb, width), []).append((f, flip, plan))
     groups = [[*key, items] for key, items in keyed.items()]
 
     def cells(g):
-        return g[1] * g[2] * len(g[3])
+        return g[0] * g[1] * len(g[2])
 
-    for flip in (False, True):
-        while len(mine := [g for g in groups if g[0] == flip]) > max_groups:
-            best = None
-            for a in range(len(mine)):
-                for b in range(a + 1, len(mine)):
-                    ga, gb = mine[a], mine[b]
-                    merged = [flip, max(ga[1], gb[1]), max(ga[2], gb[2]), ga[3] + gb[3]]
-                    extra = cells(merged) - cells(ga) - cells(gb)
-                    if best is None or extra < best[0]:
-                        best = (extra, ga, gb, merged)
-            _, ga, gb, merged = best
-            groups = [g for g in groups if g is not ga and g is not gb] + [merged]
+    while len(groups) > max_groups:
+        best = None
+        for a in range(len(groups)):
+            for b in range(a + 1, len(groups)):
+                ga, gb = groups[a], groups[b]
+                merged = [max(ga[0], gb[0]), max(ga[1], gb[1]), ga[2] + gb[2]]
+                extra = cells(merged) - cells(ga) - cells(gb)
+                if best is None or extra < best[0]:
+                    best = (extra, ga, gb, merged)
+        _, ga, gb, merged = best
+        groups = [g for g in groups if g is not ga and g is not gb] + [merged]
     return [tuple(g) for g in groups]
 
 
-@functools.partial(jax.jit, static_argnames=("flips", "shape", "batch"))
-def _solve_groups(groups, flips, params, shape, batch):
+@functools.partial(jax.jit, static_argnames=("kinds", "shape", "batch"))
+def _solve_groups(groups, kinds, params, shape, batch):
     N, H, W, Hp, Wp = shape
     dtype = groups[0][0].dtype if groups else jnp.float32
     out = jnp.zeros((N, Hp, Wp), dtype)
     steps = jnp.zeros(N, jnp.int32)
     residual = jnp.zeros(N, dtype)
     result = jnp.zeros(N, jnp.int32)
-    for (layouts, shifts, offsets, row0, nbands, index), flip in zip(groups, flips,
-                                                                      strict=True):
+    for (layouts, shifts, offsets, row0, nbands, index, flips), kind in zip(groups, kinds,
+                                                                             strict=True):
         nb = shifts.shape[1]
         band = layouts.shape[1] // nb
 
@@ -596,18 +601,25 @@ def _solve_groups(groups, flips, params, shape, batch):
         result = result.at[index].set(rs.astype(jnp.int32))
 
         def place(i, out, U=U, offsets=offsets, row0=row0, nbands=nbands, index=index,
-                  band=band, flip=flip):
+                  band=band, flips=flips, kind=kind):
             def one_band(k, out):
                 block = jax.lax.dynamic_slice_in_dim(U[i], k * band, band, axis=0)
                 r, c = row0[i] + k * band, offsets[i, k]
-                if flip:
-                    return jax.lax.dynamic_update_slice(out, block.T[None], (index[i], c, r))
-                return jax.lax.dynamic_update_slice(out, block[None], (index[i], r, c))
+
+                def transposed(o):
+                    return jax.lax.dynamic_update_slice(o, block.T[None], (index[i], c, r))
+
+                def plain(o):
+                    return jax.lax.dynamic_update_slice(o, block[None], (index[i], r, c))
+
+                if kind == 2:
+                    return jax.lax.cond(flips[i], transposed, plain, out)
+                return transposed(out) if kind == 1 else plain(out)
 
             return jax.lax.fori_loop(0, nbands[i], one_band, out)
 
         out = jax.lax.fori_loop(0, index.shape[0], place, out)
     empty = jnp.ones(N, bool)
-    for (_, _, _, _, _, index) in groups:
+    for (_, _, _, _, _, index, _) in groups:
         empty = empty.at[index].set(False)
     return PoissonSolution(out[:, :H, :W], steps, residual, empty, result)

@@ -179,9 +179,10 @@ def test_band_plans_cover_the_mask():
     masks = _arm_masks()
     for band in (4, 8, 16):
         groups = _group_plans(masks, band, 2)
+        assert len(groups) <= 2  # both orientations share the groups
         seen = set()
-        for flip, nb, width, items in groups:
-            for f, plan in items:
+        for nb, width, items in groups:
+            for f, flip, plan in items:
                 seen.add(f)
                 m = masks[f].T if flip else masks[f]
                 assert len(plan.offsets) <= nb and plan.width <= width
