@@ -65,6 +65,9 @@ def _prefix(x, op=jnp.add, block: int = 16):
     return within.reshape(-1)[:n]
 
 
+_STAGED = 1 << 20  # entries from which seed rounds and Galerkin inserts go in stages
+
+
 def _tiebreak(n: int, dtype):
     """A deterministic pseudo-random number in [0, 1) per node (a hash of its index)."""
     i = jnp.arange(n, dtype=jnp.uint32)
@@ -75,28 +78,60 @@ def _tiebreak(n: int, dtype):
 
 @functools.partial(jax.jit, static_argnames="max_rounds")
 def select_seeds(graph: Graph, beta: float = 0.2, max_rounds: int = 64) -> Bool[Array, " N"]:
-    """Seeds C (N,) bool with ``Σ_{j∈C} w_ij ≥ β Σ_j w_ij`` for every valid non-seed i."""
-    N = graph.n_nodes
+    """Seeds C (N,) bool with ``Σ_{j∈C} w_ij ≥ β Σ_j w_ij`` for every valid non-seed i.
+
+    Rounds of a parallel independent set: every unsatisfied node whose priority (its coupling
+    to the unsatisfied, plus a tie-break) beats its unsatisfied neighbours' becomes a seed.
+    A round needs only the edges touching an unsatisfied node; on large graphs, once at most
+    a quarter could, they are gathered (in order: the sums are the same to the bit) and the
+    rounds go on over those, then again at 1/16 and 1/64."""
+    N, E = graph.n_nodes, graph.src.shape[0]
     w, src, dst = graph.weight, graph.src, graph.dst
     strength = jax.ops.segment_sum(w, src, N)
     isolated = graph.valid & (strength <= _TINY)
     noise = _tiebreak(N, w.dtype)
+    ones = jnp.ones((E,), jnp.int32)
+    touching = jax.ops.segment_sum(ones, src, N) + jax.ops.segment_sum(ones, dst, N)
 
-    def unsatisfied(seeds):
-        to_c = jax.ops.segment_sum(w * seeds[dst], src, N)
-        return graph.valid & ~seeds & (to_c < beta * strength)
+    def unsatisfied(seeds, un, edges):
+        s, d, c = edges
+        to_c = jax.ops.segment_sum(c * seeds[d], s, N)
+        return un & ~seeds & (to_c < beta * strength)
 
-    def body(state):
-        seeds, un, k = state
-        pri = jax.ops.segment_sum(w * un[dst], src, N)
-        pri = pri / jnp.maximum(jnp.max(pri), _TINY) + 1e-3 * noise
-        rival = jax.ops.segment_max(jnp.where(un[dst] & (w > 0), pri[dst], -1.0), src, N)
-        seeds = seeds | (un & (pri > rival))
-        return seeds, unsatisfied(seeds), k + 1
+    def rounds(state, edges, stop):
+        s, d, c = edges
 
-    seeds, un, _ = lax.while_loop(lambda s: jnp.any(s[1]) & (s[2] < max_rounds), body,
-                                  (isolated, unsatisfied(isolated), jnp.zeros((), jnp.int32)))
-    # whatever is left after max_rounds (never seen in practice) becomes a seed: β then holds
+        def body(state):
+            seeds, un, k, _ = state
+            pri = jax.ops.segment_sum(c * un[d], s, N)
+            pri = pri / jnp.maximum(jnp.max(pri), _TINY) + 1e-3 * noise
+            rival = jax.ops.segment_max(jnp.where(un[d] & (c > 0), pri[d], -1.0), s, N)
+            new = un & (pri > rival)
+            seeds = seeds | new
+            return seeds, unsatisfied(seeds, un, edges), k + 1, jnp.any(new)
+
+        # a round that adds no seed leaves the state as it was, and so would every later one
+        # (neighbours whose priorities tie exactly block each other): stop there. A stage
+        # stops when the edges touching the unsatisfied (at most their ends' edge counts)
+        # fit the next stage's arrays.
+        return lax.while_loop(
+            lambda st: jnp.any(st[1]) & st[3] & (st[2] < max_rounds)
+            & (jnp.sum(jnp.where(st[1], touching, 0)) > stop), body, state)
+
+    lengths = [E >> 2, E >> 4, E >> 6] if E >= _STAGED else []
+    edges = (src, dst, w)
+    state = (isolated, unsatisfied(isolated, graph.valid, edges), jnp.zeros((), jnp.int32),
+             jnp.array(True))
+    state = rounds(state, edges, lengths[0] if lengths else -1)
+    for k, length in enumerate(lengths):
+        un = state[1]
+        active = un[edges[0]] | un[edges[1]]
+        pos = jnp.where(active, _prefix(active) - 1, length)
+        edges = tuple(jnp.zeros((length + 1,), x.dtype).at[pos].set(x, mode="drop")[:length]
+                      for x in edges)  # past the active ones: node 0, coupling 0
+        state = rounds(state, edges, lengths[k + 1] if k + 1 < len(lengths) else -1)
+    seeds, un, _, _ = state
+    # whatever is left (ties, or max_rounds reached) becomes a seed: β then holds
     return seeds | un
 
 
@@ -242,9 +277,6 @@ def _probe_rounds(table: _Table, a, b, h, done, stop: int, max_rounds: int):
         lambda s: (jnp.sum(~s[3]) > stop) & (s[4] < max_rounds), body,
         (table.lo, table.hi, jnp.zeros(a.shape, jnp.int32), done, jnp.zeros((), jnp.int32)))
     return _Table(lo, hi, table.weight), probe, done
-
-
-_STAGED = 1 << 20  # pairs per insert from which it probes in stages
 
 
 def _insert(table: _Table, a, b, v, active, n_rows):

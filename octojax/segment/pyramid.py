@@ -115,8 +115,9 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         if nc <= 1 or nc > params.min_shrink * n:
             break
         # P's row capacity in fine buckets (≤ 25 % padding; 12, not 16, at levels 2–3 of a
-        # 20×480×640 video). The node counts stay powers of two: the seed rule's tie-break
-        # depends on the padded count, so finer padding would change every pyramid.
+        # 20×480×640 video). The node counts stay powers of two: the Galerkin table's size
+        # follows the padded count, and with it where each coarse pair lands and so the
+        # order its terms are summed in; finer padding would move every pyramid by ulps.
         P = interpolation(g, seeds, bucket(capacity, 8, fine=True), params.sparsify)
         if not keep_graphs:  # the re-weighted couplings chose the seeds and P: not needed now
             g = eqx.tree_at(lambda t: t.weight, g, jnp.zeros((0,), g.weight.dtype))

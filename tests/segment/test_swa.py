@@ -109,6 +109,38 @@ def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level
     assert np.allclose(np.asarray(parts.features), np.asarray(whole.features))
 
 
+def test_rounds_in_stages_give_the_same_bits(monkeypatch):
+    # large graphs run the seed rounds and the Galerkin inserts in stages, over the entries
+    # still to do gathered into shorter arrays; forced into stages here (fresh compilations,
+    # the cached ones untouched), every seed and every summed coupling is the same to the bit
+    import jax
+
+    from octojax.segment import coarsen
+
+    # (a noise volume: its seed rounds go on long enough to reach every stage)
+    g = voxel_graph(np.random.default_rng(1).uniform(size=(4, 24, 24)), 10.0)
+    seeds = coarsen.select_seeds(g)
+    n, m = coarsen.seed_counts(g, seeds)
+    P = coarsen.interpolation(g, seeds, m)
+    args = (g, P, coarsen.bucket(n, 1 << 10))
+    whole, cut = galerkin(*args, chunk=256)
+    monkeypatch.setattr(coarsen, "_STAGED", 16)
+    # new functions: JAX keeps its traces per function, so a new jit of the old would not
+    # trace again
+    seeds_fn, table_fn = coarsen.select_seeds.__wrapped__, coarsen._galerkin_table.__wrapped__
+
+    def table(graph, P, n_coarse, n_chunks, chunk, size):
+        return table_fn(graph, P, n_coarse, n_chunks, chunk, size)
+
+    monkeypatch.setattr(coarsen, "_galerkin_table",
+                        jax.jit(table, static_argnames=("n_coarse", "chunk", "size")))
+    assert np.array_equal(np.asarray(jax.jit(lambda g: seeds_fn(g))(g)), np.asarray(seeds))
+    staged, cut2 = galerkin(*args, chunk=256)
+    for a, b in ((staged.plain, whole.plain), (staged.src, whole.src), (cut2, cut),
+                 (staged.internal, whole.internal)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_dropped_couplings_stay_in_the_cut(pyramid):
     # a coarse graph with its weak couplings dropped keeps them per aggregate in `dropped`:
     # kept + dropped is the exact product's degree, the cut is unchanged, and the next level
