@@ -65,6 +65,14 @@ def _prefix(x, op=jnp.add, block: int = 16):
     return within.reshape(-1)[:n]
 
 
+def _compress(keep, length: int, *arrays, fill=0):
+    """The entries of each (n,) array where ``keep``, in order, in the first slots of an
+    array of ``length`` (``fill`` after them; kept entries past ``length`` are dropped)."""
+    pos = jnp.where(keep, _prefix(keep) - 1, length)
+    return tuple(jnp.full((length + 1,), fill, x.dtype).at[pos].set(x, mode="drop")[:length]
+                 for x in arrays)
+
+
 _STAGED = 1 << 20  # entries from which seed rounds and Galerkin inserts go in stages
 
 
@@ -125,10 +133,8 @@ def select_seeds(graph: Graph, beta: float = 0.2, max_rounds: int = 64) -> Bool[
     state = rounds(state, edges, lengths[0] if lengths else -1)
     for k, length in enumerate(lengths):
         un = state[1]
-        active = un[edges[0]] | un[edges[1]]
-        pos = jnp.where(active, _prefix(active) - 1, length)
-        edges = tuple(jnp.zeros((length + 1,), x.dtype).at[pos].set(x, mode="drop")[:length]
-                      for x in edges)  # past the active ones: node 0, coupling 0
+        # past the active ones: node 0, coupling 0
+        edges = _compress(un[edges[0]] | un[edges[1]], length, *edges)
         state = rounds(state, edges, lengths[k + 1] if k + 1 < len(lengths) else -1)
     seeds, un, _, _ = state
     # whatever is left (ties, or max_rounds reached) becomes a seed: β then holds
@@ -300,10 +306,8 @@ def _insert(table: _Table, a, b, v, active, n_rows):
     idx = None  # the stage's pairs, as rows of (a, b) (n: none)
     for k, length in enumerate(lengths):
         stop = lengths[k + 1] if k + 1 < len(lengths) else 0
-        left = ~done
-        pos = jnp.where(left, _prefix(left) - 1, length)
         rows = jnp.arange(n, dtype=jnp.int32) if idx is None else idx
-        idx = jnp.full((length + 1,), n, jnp.int32).at[pos].set(rows, mode="drop")[:length]
+        idx, = _compress(~done, length, rows, fill=n)
         ic = jnp.minimum(idx, n - 1)
         table, p, done = _probe_rounds(table, a[ic], b[ic], (h[ic] + probe[ic]) % size,
                                        idx == n, stop, 1024 if stop == 0 else 64)
@@ -328,9 +332,7 @@ def _galerkin_table(graph: Graph, P: Interpolation, n_coarse: int, n_chunks: int
     # the fine pairs' ends and couplings would bound level 2's peak memory)
     m0 = count.shape[0]
     n = m0 + chunk + 1
-    pos = jnp.where(count > 0, _prefix(count > 0) - 1, n)
-    pair = jnp.full((n,), m0, jnp.int32).at[pos].set(jnp.arange(m0, dtype=jnp.int32),
-                                                     mode="drop")
+    pair, = _compress(count > 0, n, jnp.arange(m0, dtype=jnp.int32), fill=m0)
     count = count.at[pair].get(mode="fill", fill_value=0)
     start = _prefix(count) - count
     total = jnp.sum(count)
@@ -402,10 +404,8 @@ def _coarse_pairs(table_lo, table_hi, table_weight, feats, below, n_coarse: int,
     which pairs stay (``feats``, ``below``: from :func:`_coarse_nodes`). Sums match the
     table's to the bit: the order is kept, and the empty slots only added zeros."""
     taken = table_lo >= 0
-    pos = jnp.where(taken, _prefix(taken) - 1, n_used)
-    lo, hi, wc = (jnp.zeros((n_used + 1,), x.dtype).at[pos].set(x, mode="drop")[:n_used]
-                  for x in (jnp.maximum(table_lo, 0), jnp.maximum(table_hi, 0),
-                            jnp.where(taken, table_weight, 0.0)))
+    lo, hi, wc = _compress(taken, n_used, jnp.maximum(table_lo, 0), jnp.maximum(table_hi, 0),
+                           jnp.where(taken, table_weight, 0.0))
     used = jnp.arange(n_used) < jnp.sum(taken)
     cut = jax.ops.segment_sum(wc, lo, n_coarse) + jax.ops.segment_sum(wc, hi, n_coarse)
     q = _contrasts(feats)  # per aggregate, then gathered per pair
@@ -433,11 +433,7 @@ def _contrasts(feats):
 @functools.partial(jax.jit, static_argnames="n_pairs")
 def _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, n_valid, n_pairs: int) -> Graph:
     """The kept pairs of the table as ``n_pairs`` undirected edges, both directions stored."""
-    pos = jnp.where(keep, _prefix(keep) - 1, n_pairs)
-    a = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(lo)[:n_pairs]
-    b = jnp.zeros((n_pairs + 1,), jnp.int32).at[pos].set(hi)[:n_pairs]
-    u = jnp.zeros((n_pairs + 1,), wr.dtype).at[pos].set(wr)[:n_pairs]
-    c = jnp.zeros((n_pairs + 1,), wc.dtype).at[pos].set(wc)[:n_pairs]
+    a, b, u, c = _compress(keep, n_pairs, lo, hi, wr, wc)
     valid = jnp.arange(vol.shape[0]) < n_valid
     return Graph(jnp.concatenate([a, b]), jnp.concatenate([b, a]), jnp.concatenate([u, u]),
                  valid, vol, feats, diag, jnp.concatenate([c, c]), dropped)
