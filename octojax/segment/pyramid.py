@@ -40,6 +40,11 @@ from octojax.segment.coarsen import (
 )
 from octojax.segment.graph import Graph, voxel_graph
 
+_FINE_NODES = 1 << 20
+"""Levels of more aggregates than this pad their node count in fine buckets (≤ 25 %), the
+others to a power of two (small levels of different videos then share their shapes, and
+compile once)."""
+
 
 @dataclass(frozen=True)
 class SWAParams:
@@ -115,13 +120,11 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         if nc <= 1 or nc > params.min_shrink * n:
             break
         # P's row capacity in fine buckets (≤ 25 % padding; 12, not 16, at levels 2–3 of a
-        # 20×480×640 video). The node counts stay powers of two: the Galerkin table's size
-        # follows the padded count, and with it where each coarse pair lands and so the
-        # order its terms are summed in; finer padding would move every pyramid by ulps.
+        # 20×480×640 video)
         P = interpolation(g, seeds, bucket(capacity, 8, fine=True), params.sparsify)
         if not keep_graphs:  # the re-weighted couplings chose the seeds and P: not needed now
             g = eqx.tree_at(lambda t: t.weight, g, jnp.zeros((0,), g.weight.dtype))
-        n_coarse = bucket(nc, 1 << 10)
+        n_coarse = bucket(nc, 1 << 10, fine=nc > _FINE_NODES)
         sums = galerkin_sums(g, P, n_coarse)
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
         # to the host as a sparse matrix of its nonzero entries, and P and the fine graph
@@ -173,21 +176,37 @@ SHARPEN = 0.15
 """d1, the memberships' sharpening between levels (ALGORITHMS.md §3.1)."""
 
 
-def _sharpened(M: sparse.csr_array, d1: float) -> sparse.csr_array:
+def _sharpened(M: sparse.csr_array, d1: float, pool: ThreadPoolExecutor | None = None,
+               blocks: int = 1) -> sparse.csr_array:
     """Rows of memberships (summing to 1) sharpened: entries below d1 → 0 (a row keeps its
     largest), rows renormalised to sum 1 — which takes an entry above 1 − d1 to 1, the others
-    being below d1. Empty rows stay empty."""
-    counts = np.diff(M.indptr)
+    being below d1. Empty rows stay empty. With a ``pool``: in ``blocks`` of rows on it."""
+    cuts = np.linspace(0, M.shape[0], blocks + 1).astype(np.int64)
+    parts = list((map if pool is None else pool.map)(
+        partial(_sharpened_rows, M, d1=d1), cuts[:-1], cuts[1:]))
+    offsets = np.cumsum([0] + [len(data) for data, _, _ in parts])
+    indptr = np.concatenate([[0]] + [ptr[1:] + o for (_, _, ptr), o in
+                                     zip(parts, offsets[:-1], strict=True)])
+    return sparse.csr_array((np.concatenate([data for data, _, _ in parts]),
+                             np.concatenate([indices for _, indices, _ in parts]),
+                             indptr.astype(M.indptr.dtype)), shape=M.shape)
+
+
+def _sharpened_rows(M: sparse.csr_array, a: int, b: int, *, d1: float):
+    """:func:`_sharpened` of rows a … b − 1: their data, indices and indptr (from 0)."""
+    lo = M.indptr[a]
+    data, indices, ptr = M.data[lo:M.indptr[b]], M.indices[lo:M.indptr[b]], M.indptr[a:b + 1] - lo
+    counts = np.diff(ptr)
     full = counts > 0
-    top = np.zeros(len(counts), M.data.dtype)
-    top[full] = np.maximum.reduceat(M.data, M.indptr[:-1][full])
-    keep = M.data >= np.repeat(np.minimum(top, d1), counts)
-    data, indices = M.data[keep], M.indices[keep]
-    indptr = np.concatenate([[0], np.cumsum(keep, dtype=M.indptr.dtype)])[M.indptr]
+    top = np.zeros(len(counts), data.dtype)
+    top[full] = np.maximum.reduceat(data, ptr[:-1][full])
+    keep = data >= np.repeat(np.minimum(top, d1), counts)
+    data, indices = data[keep], indices[keep]
+    indptr = np.concatenate([[0], np.cumsum(keep, dtype=ptr.dtype)])[ptr]
     kept = np.diff(indptr)
     total = np.ones(len(counts), data.dtype)
     total[full] = np.add.reduceat(data, indptr[:-1][full])
-    return sparse.csr_array((data / np.repeat(total, kept), indices, indptr), shape=M.shape)
+    return data / np.repeat(total, kept), indices, indptr
 
 
 def _strongest(M: sparse.csr_array) -> np.ndarray:
@@ -254,7 +273,8 @@ def _walks(pyramid: Pyramid, voxels, d1: float):
     with ThreadPoolExecutor(threads) as pool:
         for lv in pyramid.levels:
             if carry_hard:
-                S = _sharpened(lv.P, d1)  # a node's row: where a voxel wholly in it goes
+                # a node's row: where a voxel wholly in it goes
+                S = _sharpened(lv.P, d1, pool, threads)
                 single = np.diff(S.indptr) == 1
                 lead = np.zeros(S.shape[0], np.int32)
                 lead[single] = S.indices[S.indptr[:-1][single]]
