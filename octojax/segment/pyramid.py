@@ -43,7 +43,9 @@ from octojax.segment.graph import Graph, voxel_graph
 _FINE_NODES = 1 << 20
 """Levels of more aggregates than this pad their node count in fine buckets (≤ 25 %), the
 others to a power of two (small levels of different videos then share their shapes, and
-compile once)."""
+compile once). The Galerkin table's size follows the padded count, so a finer padding can
+give a level a smaller table, whose sums run in another order (the same to rounding): every
+level of a 20 × 480 × 640 video kept its table size, and its pyramid, to the bit."""
 
 
 @dataclass(frozen=True)

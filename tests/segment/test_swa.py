@@ -297,3 +297,55 @@ def test_dropping_does_not_hang_on_rounding():
         coarse, _ = galerkin(scaled, P, bucket(nc, 1 << 10), drop=0.05)
         kept.append(np.count_nonzero(np.asarray(coarse.plain)))
     assert len(set(kept)) == 1
+
+
+def test_fine_node_padding_changes_only_the_padding(monkeypatch):
+    """Large levels pad their node counts in fine buckets (forced here for every level): the
+    padded sizes are no longer all powers of two; the real aggregates, their Γ and P agree
+    to rounding (the Galerkin table's size follows the padded count — here level 1's table
+    is smaller, so its sums run in another order) and the labels of every level are the
+    same."""
+    from octojax.segment import pyramid as pyramid_module
+
+    vol = np.random.default_rng(2).uniform(size=(2, 40, 40))  # 1288 aggregates at level 1
+    coarse = build_pyramid(vol)
+    monkeypatch.setattr(pyramid_module, "_FINE_NODES", 0)
+    fine = build_pyramid(vol)
+    assert fine.n_levels == coarse.n_levels
+    assert any(lv.P.shape[1] & (lv.P.shape[1] - 1) for lv in fine.levels)  # not powers of 2
+    rows = vol.size
+    for a, b in zip(coarse.levels, fine.levels, strict=True):
+        assert a.n == b.n
+        np.testing.assert_allclose(b.gamma[:b.n], a.gamma[:a.n], rtol=1e-12)
+        assert np.all(np.isinf(b.gamma[b.n:]))
+        real_a, real_b = a.P[:rows, :a.n], b.P[:rows, :b.n]
+        assert real_a.nnz == a.P.nnz == b.P.nnz == real_b.nnz
+        dense_a, dense_b = real_a.toarray(), real_b.toarray()  # (a row's order may differ)
+        assert np.array_equal(dense_a > 0, dense_b > 0)
+        np.testing.assert_allclose(dense_b, dense_a, rtol=1e-12)
+        rows = a.n
+    for s in range(1, coarse.n_levels + 1):
+        assert np.array_equal(labels(coarse, s), labels(fine, s))
+
+
+def test_sharpening_in_row_blocks_is_the_same():
+    """The labels sharpen each level's P in blocks of rows on the walk's threads: the same
+    bits as in one piece, empty rows and tied maxima included."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scipy import sparse
+
+    from octojax.segment.pyramid import SHARPEN, _sharpened
+
+    rng = np.random.default_rng(3)
+    M = sparse.random_array((1000, 300), density=0.01, rng=rng, format="csr")
+    M = sparse.csr_array(M.multiply(1 / np.maximum(M.sum(axis=1), 1e-30)[:, None]))
+    M.data[:50] = M.data[50:100]  # some ties
+    one = _sharpened(M, SHARPEN)
+    assert np.any(np.diff(one.indptr) == 0)  # empty rows kept empty
+    with ThreadPoolExecutor(2) as pool:
+        for blocks in (2, 3, 7):
+            many = _sharpened(M, SHARPEN, pool, blocks)
+            for x, y in ((many.data, one.data), (many.indices, one.indices),
+                         (many.indptr, one.indptr)):
+                assert np.array_equal(x, y)
