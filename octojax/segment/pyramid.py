@@ -186,6 +186,8 @@ def _sharpened(M: sparse.csr_array, d1: float, pool: ThreadPoolExecutor | None =
     cuts = np.linspace(0, M.shape[0], blocks + 1).astype(np.int64)
     parts = list((map if pool is None else pool.map)(
         partial(_sharpened_rows, M, d1=d1), cuts[:-1], cuts[1:]))
+    if len(parts) == 1:
+        return sparse.csr_array(parts[0], shape=M.shape)
     offsets = np.cumsum([0] + [len(data) for data, _, _ in parts])
     indptr = np.concatenate([[0]] + [ptr[1:] + o for (_, _, ptr), o in
                                      zip(parts, offsets[:-1], strict=True)])
