@@ -76,6 +76,15 @@ def _compress(keep, length: int, *arrays, fill=0):
 _STAGED = 1 << 20  # entries from which seed rounds and Galerkin inserts go in stages
 
 
+def _stages(n: int, last: int) -> tuple[list[int], list[int]]:
+    """The staged arrays' lengths for rounds over n entries (n/4, n/16, n/64; none below
+    :data:`_STAGED`), and each run's stop — its rounds go on while more than it is left:
+    ``stops[0]`` for the run over all n, ``stops[k + 1]`` for stage k's (the next stage's
+    length; ``last`` after the final run)."""
+    lengths = [n >> 2, n >> 4, n >> 6] if n >= _STAGED else []
+    return lengths, lengths + [last]
+
+
 def _tiebreak(n: int, dtype):
     """A deterministic pseudo-random number in [0, 1) per node (a hash of its index)."""
     i = jnp.arange(n, dtype=jnp.uint32)
@@ -126,16 +135,16 @@ def select_seeds(graph: Graph, beta: float = 0.2, max_rounds: int = 64) -> Bool[
             lambda st: jnp.any(st[1]) & st[3] & (st[2] < max_rounds)
             & (jnp.sum(jnp.where(st[1], touching, 0)) > stop), body, state)
 
-    lengths = [E >> 2, E >> 4, E >> 6] if E >= _STAGED else []
+    lengths, stops = _stages(E, -1)
     edges = (src, dst, w)
     state = (isolated, unsatisfied(isolated, graph.valid, edges), jnp.zeros((), jnp.int32),
              jnp.array(True))
-    state = rounds(state, edges, lengths[0] if lengths else -1)
+    state = rounds(state, edges, stops[0])
     for k, length in enumerate(lengths):
         un = state[1]
         # past the active ones: node 0, coupling 0
         edges = _compress(un[edges[0]] | un[edges[1]], length, *edges)
-        state = rounds(state, edges, lengths[k + 1] if k + 1 < len(lengths) else -1)
+        state = rounds(state, edges, stops[k + 1])
     seeds, un, _, _ = state
     # whatever is left (ties, or max_rounds reached) becomes a seed: β then holds
     return seeds | un
@@ -299,13 +308,13 @@ def _insert(table: _Table, a, b, v, active, n_rows):
     # each stage's rounds stop when at most the next stage's length is left (the last, when
     # none is); a table too full for these round limits reports it (the caller grows it).
     # Below a million pairs the stages save little and cost ~1.5 s of compiling per level.
-    lengths = [n >> 2, n >> 4, n >> 6] if n >= _STAGED else []
-    table, probe, done = _probe_rounds(table, a, b, h, ~active, lengths[0] if lengths else 0,
+    lengths, stops = _stages(n, 0)
+    table, probe, done = _probe_rounds(table, a, b, h, ~active, stops[0],
                                        64 if lengths else 1024)
-    placed = jnp.sum(~done) <= (lengths[0] if lengths else 0)
+    placed = jnp.sum(~done) <= stops[0]
     idx = None  # the stage's pairs, as rows of (a, b) (n: none)
     for k, length in enumerate(lengths):
-        stop = lengths[k + 1] if k + 1 < len(lengths) else 0
+        stop = stops[k + 1]
         rows = jnp.arange(n, dtype=jnp.int32) if idx is None else idx
         idx, = _compress(~done, length, rows, fill=n)
         ic = jnp.minimum(idx, n - 1)
