@@ -6,7 +6,15 @@ float32 paths are still tested: arrays created as float32 stay float32 under x64
 import os
 from pathlib import Path
 
-import jax
+# XLA's CPU compiler without LLVM's optimisations and with its classic fusion emitters: the
+# suite compiles a few hundred programs and runs most of them once on small inputs, so
+# compiling is most of its time (~3× less this way). The arithmetic is the same IEEE
+# operations (fast-math is off either way); only the speed of the compiled code differs.
+os.environ["XLA_FLAGS"] = " ".join(
+    [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0",
+     "--xla_cpu_use_fusion_emitters=false"]).strip()
+
+import jax  # noqa: E402
 import pytest
 
 jax.config.update("jax_enable_x64", True)
