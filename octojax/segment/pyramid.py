@@ -5,13 +5,12 @@ work jitted on arrays padded to powers of two) until the graph stops shrinking. 
 keeps the interpolation P (as padded rows), the plain Galerkin graph (volumes, features,
 couplings, internal couplings) and the saliency Γ of every aggregate.
 
-Labels are hard and top-down, as the method has them: the memberships of the voxels in the
-aggregates of level s are the products ``P1 P2 … Ps``, sharpened after every product (entries
-below d1 = 0.15 → 0, above 1 − d1 → 1, rows renormalised), and a voxel's label is its
-strongest membership. :func:`level_labels` walks the levels once; voxels whose membership is
-a single 1 are carried as one integer, the others as sparse rows (on the 20 × 480 × 640
-benchmark scene, three quarters of the voxels keep two or more memberships ≥ d1 at every
-level). Level 0's labels are the voxels themselves.
+Labels are hard and top-down, as the method has them: the memberships of the nodes of each
+level in the aggregates of level s come down the pyramid from them — M_{s−1} = sharpen(Ps),
+M_r = sharpen(P_{r+1} M_{r+1}) (entries below d1 = 0.15 → 0, above 1 − d1 → 1, rows
+renormalised) — and a voxel's label is its strongest membership in P1 M1. Only level 1 has as
+many rows as a large fraction of the voxels; the voxels' own rows are one product, of which
+each row's strongest entry is kept. Level 0's labels are the voxels themselves.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ import ctypes
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from functools import partial
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -74,8 +72,8 @@ class SWAParams:
 @dataclass
 class Level:
     """One level s ≥ 1: the interpolation P from level s − 1, a sparse (N_{s−1}, N_s) matrix
-    on the host (the levels' padded sizes; padding rows empty; the voxels' memberships are
-    the products ``P1 @ P2 @ …``, sharpened: :func:`level_labels`); the real node count; per
+    on the host (the levels' padded sizes; padding rows empty; the voxels' memberships come
+    down through them, sharpened: :func:`level_labels`); the real node count; per
     aggregate (padded to the level's size) its saliency Γ (padded entries +inf) and volume.
     Kept only when asked, for checks: ``interpolation``, P as the padded rows the kernels
     use; ``graph``, the coarse graph (couplings re-weighted and sparsified, as the next
@@ -178,39 +176,22 @@ SHARPEN = 0.15
 """d1, the memberships' sharpening between levels (ALGORITHMS.md §3.1)."""
 
 
-def _sharpened(M: sparse.csr_array, d1: float, pool: ThreadPoolExecutor | None = None,
-               blocks: int = 1) -> sparse.csr_array:
+def _sharpened(M: sparse.csr_array, d1: float) -> sparse.csr_array:
     """Rows of memberships (summing to 1) sharpened: entries below d1 → 0 (a row keeps its
     largest), rows renormalised to sum 1 — which takes an entry above 1 − d1 to 1, the others
-    being below d1. Empty rows stay empty. With a ``pool``: in ``blocks`` of rows on it."""
-    cuts = np.linspace(0, M.shape[0], blocks + 1).astype(np.int64)
-    parts = list((map if pool is None else pool.map)(
-        partial(_sharpened_rows, M, d1=d1), cuts[:-1], cuts[1:]))
-    if len(parts) == 1:
-        return sparse.csr_array(parts[0], shape=M.shape)
-    offsets = np.cumsum([0] + [len(data) for data, _, _ in parts])
-    indptr = np.concatenate([[0]] + [ptr[1:] + o for (_, _, ptr), o in
-                                     zip(parts, offsets[:-1], strict=True)])
-    return sparse.csr_array((np.concatenate([data for data, _, _ in parts]),
-                             np.concatenate([indices for _, indices, _ in parts]),
-                             indptr.astype(M.indptr.dtype)), shape=M.shape)
-
-
-def _sharpened_rows(M: sparse.csr_array, a: int, b: int, *, d1: float):
-    """:func:`_sharpened` of rows a … b − 1: their data, indices and indptr (from 0)."""
-    lo = M.indptr[a]
-    data, indices, ptr = M.data[lo:M.indptr[b]], M.indices[lo:M.indptr[b]], M.indptr[a:b + 1] - lo
+    being below d1. Empty rows stay empty."""
+    data, indices, ptr = M.data, M.indices, M.indptr
     counts = np.diff(ptr)
     full = counts > 0
     top = np.zeros(len(counts), data.dtype)
     top[full] = np.maximum.reduceat(data, ptr[:-1][full])
     keep = data >= np.repeat(np.minimum(top, d1), counts)
-    data, indices = data[keep], indices[keep]
     indptr = np.concatenate([[0], np.cumsum(keep, dtype=ptr.dtype)])[ptr]
     kept = np.diff(indptr)
     total = np.ones(len(counts), data.dtype)
-    total[full] = np.add.reduceat(data, indptr[:-1][full])
-    return data / np.repeat(total, kept), indices, indptr
+    total[full] = np.add.reduceat(data[keep], indptr[:-1][full])
+    return sparse.csr_array((data[keep] / np.repeat(total, kept), indices[keep], indptr),
+                            shape=M.shape)
 
 
 def _strongest(M: sparse.csr_array) -> np.ndarray:
@@ -221,78 +202,71 @@ def _strongest(M: sparse.csr_array) -> np.ndarray:
                                         M.shape[1]), M.indptr[:-1]).astype(np.int32)
 
 
-class _Walk:
-    """Some voxels' sharpened memberships at the current level: ``hard`` (n,) the node of
-    those whose membership is a single 1, else −1; ``soft`` the others' rows (CSR), at
-    positions ``soft_at``."""
-
-    def __init__(self, voxels: np.ndarray, n_rows: int, carry_hard: bool):
-        """``carry_hard`` False (a few voxels): every row is kept, none needs S."""
-        n = len(voxels)
-        self.hard = voxels.astype(np.int32) if carry_hard else np.full(n, -1, np.int32)
-        self.soft_at = np.zeros(0, np.int64) if carry_hard else np.arange(n)
-        self.soft = None if carry_hard else sparse.csr_array(
-            (np.ones(n), voxels, np.arange(n + 1)), shape=(n, n_rows))
-
-    def step(self, P: sparse.csr_array, S: sparse.csr_array, lead: np.ndarray,
-             single: np.ndarray, d1: float) -> None:
-        """Up one level: P its interpolation, S = sharpen(P) (None: no voxel is carried
-        hard), ``lead`` and ``single`` each node's strongest aggregate and whether its row of
-        S is that one alone."""
-        hard = self.hard
-        if self.soft is not None:
-            self.soft = _sharpened(self.soft @ P, d1)
-        if S is None:
-            return
-        h = np.nonzero(hard >= 0)[0]
-        go = h[~single[hard[h]]]  # wholly in a node that splits
-        rows = S[hard[go]]
-        hard[h] = lead[hard[h]]
-        hard[go] = -1
-        soft = rows if self.soft is None else sparse.vstack([self.soft, rows], format="csr")
-        soft_at = np.concatenate([self.soft_at, go])
-        settled = np.diff(soft.indptr) == 1
-        hard[soft_at[settled]] = soft.indices[soft.indptr[:-1][settled]]
-        self.soft, self.soft_at = soft[~settled], soft_at[~settled]
-
-    def labels(self) -> np.ndarray:
-        lab = self.hard.copy()
-        if len(self.soft_at):
-            lab[self.soft_at] = _strongest(self.soft)
-        return lab
+_BLOCK = 1_000_000
+"""Rows from which the labels' products run in blocks on threads (each at most this long)."""
 
 
-def _walks(pyramid: Pyramid, voxels, d1: float):
-    """Yield, after each level, the walks of ``voxels`` (flat indices; None: all) in blocks of
-    at most 1 M voxels (the temporaries of a step are a block's) on a thread per core (scipy
-    and numpy release the GIL: 2 cores ≈ 1.9× on 6 M voxels)."""
+def _in_blocks(f, M: sparse.csr_array, pool: ThreadPoolExecutor, threads: int) -> list:
+    """``[f(M[a:b]), …]`` over runs of M's rows, on ``pool``: one run below 1 M rows, else
+    at least one per thread and at most 1 M rows each (the temporaries are a run's)."""
+    n = M.shape[0]
+    blocks = max(threads, -(-n // _BLOCK)) if n >= _BLOCK and threads > 1 else 1
+    if blocks == 1:
+        return [f(M)]
+    cuts = np.linspace(0, n, blocks + 1).astype(np.int64)
+    return list(pool.map(lambda a, b: f(M[a:b]), cuts[:-1], cuts[1:]))
+
+
+def _scattered(M: sparse.csr_array, rows: np.ndarray, n: int) -> sparse.csr_array:
+    """M's rows placed at ``rows`` (increasing) of an (n, ·) matrix, the other rows empty."""
+    counts = np.zeros(n, np.int64)
+    counts[rows] = np.diff(M.indptr)
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(M.indptr.dtype)
+    return sparse.csr_array((M.data, M.indices, indptr), shape=(n, M.shape[1]))
+
+
+def _top_down(pyramid: Pyramid, level: int, voxels, d1: float,
+              pool: ThreadPoolExecutor, threads: int) -> np.ndarray:
+    """Hard labels (n,) int32 at ``level`` ≥ 1 of ``voxels`` (flat indices; None: every
+    voxel): M_{s−1} = sharpen(P_s), M_r = sharpen(P_{r+1} M_{r+1}) for r = s − 2 … 1, and a
+    voxel's label is the strongest entry of its row of P_1 M_1 (sharpening keeps a row's
+    strongest entry, so the last one is not needed). For a few voxels only the rows of the
+    nodes they reach are multiplied, at their places in each level (the same sums)."""
     T, H, W = pyramid.shape
-    vox = np.arange(T * H * W) if voxels is None else np.asarray(voxels).ravel()
-    threads = max(1, min(os.cpu_count() or 1, 8, len(vox) // 100_000))
-    n = max(threads, -(-len(vox) // 1_000_000))
-    carry_hard = len(vox) >= 10_000  # else the nodes' rows S would cost more than the voxels
-    rows0 = pyramid.levels[0].P.shape[0] if pyramid.levels else T * H * W
-    walks = [_Walk(b, rows0, carry_hard) for b in np.array_split(vox, n)]
-    S = lead = single = None
-    with ThreadPoolExecutor(threads) as pool:
-        for lv in pyramid.levels:
-            if carry_hard:
-                # a node's row: where a voxel wholly in it goes
-                S = _sharpened(lv.P, d1, pool, threads)
-                single = np.diff(S.indptr) == 1
-                lead = np.zeros(S.shape[0], np.int32)
-                lead[single] = S.indices[S.indptr[:-1][single]]
-            list(pool.map(partial(_Walk.step, P=lv.P, S=S, lead=lead, single=single, d1=d1),
-                          walks))
-            yield walks, pool
+    Ps = [lv.P for lv in pyramid.levels[:level]]
+    if voxels is None:
+        Ps[0] = Ps[0][:T * H * W]
+    else:  # each level's rows that the voxels reach
+        reach = [np.asarray(voxels, np.int64).ravel()]
+        for P in Ps[:-1]:
+            reach.append(np.unique(P[reach[-1]].indices))
+        Ps = [P[rows] for P, rows in zip(Ps, reach, strict=True)]
+    M = None  # level r + 1's memberships (None: level s's own, the identity)
+    for r in range(level - 1, 0, -1):
+        M = sparse.vstack(_in_blocks(
+            lambda B, M=M: _sharpened(B if M is None else B @ M, d1), Ps[r], pool, threads),
+            format="csr")
+        if voxels is not None:
+            M = _scattered(M, reach[r], pyramid.levels[r].P.shape[0])
+    return np.concatenate(_in_blocks(lambda B: _strongest(B if M is None else B @ M),
+                                     Ps[0], pool, threads))
+
+
+def _label_threads(n: int) -> int:
+    """Threads for the labels of n voxels: one per core from 100 000 voxels on (scipy and
+    numpy release the GIL)."""
+    return max(1, min(os.cpu_count() or 1, 8, n // 100_000))
 
 
 def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
     """Yield, for levels s = 1 … n, the hard labels (n_voxels,) int32 of ``voxels`` (flat
     indices into the (T, H, W) volume; default every voxel, in order): the strongest of each
-    voxel's sharpened memberships ``sharpen(… sharpen(sharpen(P1) P2) … Ps)`` (§3.1)."""
-    for walks, pool in _walks(pyramid, voxels, d1):
-        yield np.concatenate(list(pool.map(_Walk.labels, walks)))
+    voxel's top-down memberships ``P1 sharpen(P2 sharpen(… sharpen(Ps)))`` (§3.1)."""
+    n = int(np.prod(pyramid.shape)) if voxels is None else np.asarray(voxels).size
+    threads = _label_threads(n)
+    with ThreadPoolExecutor(threads) as pool:
+        for s in range(1, pyramid.n_levels + 1):
+            yield _top_down(pyramid, s, voxels, d1, pool, threads)
 
 
 def labels(pyramid: Pyramid, level: int, d1: float = SHARPEN) -> np.ndarray:
@@ -302,9 +276,9 @@ def labels(pyramid: Pyramid, level: int, d1: float = SHARPEN) -> np.ndarray:
     T, H, W = pyramid.shape
     if level == 0:
         return np.arange(T * H * W, dtype=np.int32).reshape(T, H, W)
-    for s, (walks, pool) in enumerate(_walks(pyramid, None, d1), 1):
-        if s == level:
-            return np.concatenate(list(pool.map(_Walk.labels, walks))).reshape(T, H, W)
+    threads = _label_threads(T * H * W)
+    with ThreadPoolExecutor(threads) as pool:
+        return _top_down(pyramid, level, None, d1, pool, threads).reshape(T, H, W)
 
 
 def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:

@@ -225,30 +225,34 @@ def test_labels_and_clicked_silhouette(pyramid):
         labels(pyr, pyr.n_levels + 1)
 
 
-def test_labels_are_the_sharpened_products_of_P(pyramid):
-    """Level s's labels: the argmax of sharpen(… sharpen(sharpen(P1) P2) … Ps), sharpening
-    (§3.1, d1 = 0.15) computed here densely, row by row."""
+def test_labels_are_the_sharpened_top_down_products_of_P(pyramid):
+    """Level s's labels: the argmax of the top-down memberships P1 sharpen(P2 sharpen(…
+    sharpen(Ps))) (§3.1, d1 = 0.15), computed here densely."""
     pyr, vol, _ = pyramid
     d1 = 0.15
 
-    def sharpen(row):
-        keep = (row >= d1) | (row == row.max())
-        row = np.where(keep, np.where(row > 1 - d1, 1.0, row), 0.0)
-        return row / row.sum()
+    def sharpen(M):  # row by row; empty (padding) rows stay empty
+        top = M.max(1, keepdims=True)
+        keep = (M >= d1) | ((M == top) & (top > 0))
+        M = np.where(keep, np.where(M > 1 - d1, 1.0, M), 0.0)
+        return M / np.maximum(M.sum(1, keepdims=True), 1e-300)
 
-    M = np.eye(vol.size)
+    Ps = [_dense_P(lv) for lv in pyr.levels]
     walked = list(level_labels(pyr))
     assert len(walked) == pyr.n_levels
     some = [0, 41, 500, vol.size - 1]
-    for s, (lv, lab) in enumerate(zip(pyr.levels, walked, strict=True), 1):
-        M = np.stack([sharpen(r) for r in M @ _dense_P(lv)[:M.shape[1]]])
-        assert np.allclose(M.sum(1), 1)
-        sure = np.ptp(np.sort(M, 1)[:, -2:], axis=1) > 1e-9  # no tie for the strongest
-        assert np.array_equal(lab[sure], np.argmax(M, 1)[sure])
+    for s, lab in enumerate(walked, 1):
+        M = np.eye(Ps[s - 1].shape[1])  # level s's aggregates
+        for P in Ps[1:s][::-1]:  # P_s, …, P_2: the memberships of level 1's nodes
+            M = sharpen(P @ M)
+        U = sharpen(Ps[0][:vol.size] @ M)
+        assert np.allclose(U.sum(1), 1)
+        sure = np.ptp(np.sort(U, 1)[:, -2:], axis=1) > 1e-9  # no tie for the strongest
+        assert np.array_equal(lab[sure], np.argmax(U, 1)[sure])
         assert np.array_equal(labels(pyr, s).reshape(-1), lab)
-        # walked for those few voxels alone (without the nodes' rows): the same labels
+        # for those few voxels alone (only the nodes they reach): the same labels
         assert np.array_equal(list(level_labels(pyr, some))[s - 1], lab[some])
-    assert np.mean(M.max(1) == 1) > 0.5  # at the top, most memberships are a single 1
+    assert np.mean(U.max(1) == 1) > 0.5  # at the top, most memberships are a single 1
 
 
 def test_isolated_voxels_become_seeds():
@@ -328,24 +332,35 @@ def test_fine_node_padding_changes_only_the_padding(monkeypatch):
         assert np.array_equal(labels(coarse, s), labels(fine, s))
 
 
-def test_sharpening_in_row_blocks_is_the_same():
-    """The labels sharpen each level's P in blocks of rows on the walk's threads: the same
-    bits as in one piece, empty rows and tied maxima included."""
+def test_labels_in_row_blocks_are_the_same(pyramid, monkeypatch):
+    """Long levels' products and sharpenings run in blocks of rows on threads: the same bits
+    as in one piece, at every level."""
     from concurrent.futures import ThreadPoolExecutor
 
+    import octojax.segment.pyramid as swa
+
+    pyr, _, _ = pyramid
+    whole = [labels(pyr, s).reshape(-1) for s in range(1, pyr.n_levels + 1)]
+    monkeypatch.setattr(swa, "_BLOCK", 100)  # every level's P has ≥ 960 rows
+    with ThreadPoolExecutor(2) as pool:
+        for s, lab in enumerate(whole, 1):
+            for threads in (2, 3):
+                assert np.array_equal(swa._top_down(pyr, s, None, swa.SHARPEN, pool, threads),
+                                      lab)
+
+
+def test_sharpening_keeps_rows_strongest_and_empty_rows_empty():
     from scipy import sparse
 
-    from octojax.segment.pyramid import SHARPEN, _sharpened
+    from octojax.segment.pyramid import SHARPEN, _sharpened, _strongest
 
     rng = np.random.default_rng(3)
     M = sparse.random_array((1000, 300), density=0.01, rng=rng, format="csr")
     M = sparse.csr_array(M.multiply(1 / np.maximum(M.sum(axis=1), 1e-30)[:, None]))
     M.data[:50] = M.data[50:100]  # some ties
-    one = _sharpened(M, SHARPEN)
-    assert np.any(np.diff(one.indptr) == 0)  # empty rows kept empty
-    with ThreadPoolExecutor(2) as pool:
-        for blocks in (2, 3, 7):
-            many = _sharpened(M, SHARPEN, pool, blocks)
-            for x, y in ((many.data, one.data), (many.indices, one.indices),
-                         (many.indptr, one.indptr)):
-                assert np.array_equal(x, y)
+    S = _sharpened(M, SHARPEN)
+    empty = np.diff(M.indptr) == 0
+    assert empty.any() and np.array_equal(np.diff(S.indptr) == 0, empty)
+    assert np.allclose(S.sum(axis=1)[~empty], 1)
+    full = np.nonzero(~empty)[0]
+    assert np.array_equal(_strongest(S[full]), _strongest(M[full]))
