@@ -18,7 +18,6 @@ import os
 import shutil
 import threading
 import tomllib
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,8 +78,7 @@ class View:
     proposal_note: str = ""
     edited: bool = False
     composite: bytes = b""
-    _labels: list = field(default_factory=list)  # levels 1, 2, … as far as walked
-    _walk: Iterator | None = None  # the walk up the levels (level_labels), continued
+    _labels: dict = field(default_factory=dict)  # level → labels, each made once
 
     @property
     def size(self) -> tuple[int, int]:
@@ -92,17 +90,14 @@ class View:
         return 0 if self.pyramid is None else self.pyramid.n_levels
 
     def labels(self, level: int) -> np.ndarray:
-        """(t, h, w) int32 segment labels of the window at ``level`` (0: the voxel index).
-        The levels are walked once, upwards as far as asked, and each is kept."""
-        from octojax.segment import labels, level_labels
+        """(t, h, w) int32 segment labels of the window at ``level`` (0: the voxel index);
+        each level's are made once, when first asked for, and kept."""
+        from octojax.segment import labels
 
-        if level == 0 or not 0 <= level <= self.n_levels:
-            return labels(self.pyramid, level)  # (an InputError for a level out of range)
-        if self._walk is None:
-            self._walk = level_labels(self.pyramid)
-        while len(self._labels) < level:
-            self._labels.append(next(self._walk).reshape(self.pyramid.shape))
-        return self._labels[level - 1]
+        if level not in self._labels:
+            # (an InputError for a level out of range)
+            self._labels[level] = labels(self.pyramid, level)
+        return self._labels[level]
 
     def local(self, clicks: np.ndarray) -> np.ndarray:
         """Clicks (K, 3) in the config's coordinates → (K', 3) integer (x, y, frame) in the
