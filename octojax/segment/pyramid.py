@@ -207,8 +207,9 @@ _BLOCK = 1_000_000
 
 
 def _in_blocks(f, M: sparse.csr_array, pool: ThreadPoolExecutor, threads: int) -> list:
-    """``[f(M[a:b]), …]`` over runs of M's rows, on ``pool``: one run below 1 M rows, else
-    at least one per thread and at most 1 M rows each (the temporaries are a run's)."""
+    """``[f(M[a:b]), …]`` over runs of M's rows, on ``pool``: one run below :data:`_BLOCK`
+    rows, else at least one per thread and at most ``_BLOCK`` rows each (the temporaries
+    are a run's)."""
     n = M.shape[0]
     blocks = max(threads, -(-n // _BLOCK)) if n >= _BLOCK and threads > 1 else 1
     if blocks == 1:
@@ -243,9 +244,9 @@ def _top_down(pyramid: Pyramid, level: int, voxels, d1: float,
         Ps = [P[rows] for P, rows in zip(Ps, reach, strict=True)]
     M = None  # level r + 1's memberships (None: level s's own, the identity)
     for r in range(level - 1, 0, -1):
-        M = sparse.vstack(_in_blocks(
-            lambda B, M=M: _sharpened(B if M is None else B @ M, d1), Ps[r], pool, threads),
-            format="csr")
+        parts = _in_blocks(lambda B, M=M: _sharpened(B if M is None else B @ M, d1), Ps[r],
+                           pool, threads)
+        M = parts[0] if len(parts) == 1 else sparse.vstack(parts, format="csr")
         if voxels is not None:
             M = _scattered(M, reach[r], pyramid.levels[r].P.shape[0])
     return np.concatenate(_in_blocks(lambda B: _strongest(B if M is None else B @ M),
