@@ -180,18 +180,17 @@ def _sharpened(M: sparse.csr_array, d1: float) -> sparse.csr_array:
     """Rows of memberships (summing to 1) sharpened: entries below d1 → 0 (a row keeps its
     largest), rows renormalised to sum 1 — which takes an entry above 1 − d1 to 1, the others
     being below d1. Empty rows stay empty."""
-    data, indices, ptr = M.data, M.indices, M.indptr
-    counts = np.diff(ptr)
+    counts = np.diff(M.indptr)
     full = counts > 0
-    top = np.zeros(len(counts), data.dtype)
-    top[full] = np.maximum.reduceat(data, ptr[:-1][full])
-    keep = data >= np.repeat(np.minimum(top, d1), counts)
-    indptr = np.concatenate([[0], np.cumsum(keep, dtype=ptr.dtype)])[ptr]
+    top = np.zeros(len(counts), M.data.dtype)
+    top[full] = np.maximum.reduceat(M.data, M.indptr[:-1][full])
+    keep = M.data >= np.repeat(np.minimum(top, d1), counts)
+    data, indices = M.data[keep], M.indices[keep]
+    indptr = np.concatenate([[0], np.cumsum(keep, dtype=M.indptr.dtype)])[M.indptr]
     kept = np.diff(indptr)
     total = np.ones(len(counts), data.dtype)
-    total[full] = np.add.reduceat(data[keep], indptr[:-1][full])
-    return sparse.csr_array((data[keep] / np.repeat(total, kept), indices[keep], indptr),
-                            shape=M.shape)
+    total[full] = np.add.reduceat(data, indptr[:-1][full])
+    return sparse.csr_array((data / np.repeat(total, kept), indices, indptr), shape=M.shape)
 
 
 def _strongest(M: sparse.csr_array) -> np.ndarray:
