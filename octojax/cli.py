@@ -346,13 +346,14 @@ def cmd_refine(args) -> int:
 def cmd_segment(args) -> int:
     from octojax.io import write_npz
     from octojax.io.config import load_config
-    from octojax.io.report import write_pyramid_pictures
+    from octojax.io.report import write_pyramid_pictures, write_segment_tables
     from octojax.pipeline import load_recording, segment_views
 
     config = load_config(args.config)
     recording = load_recording(config)
     segs = segment_views(config, recording, _Progress())
     written = write_pyramid_pictures(segs, recording.rig.names, args.out)
+    written += write_segment_tables(segs, recording.rig.names, args.out)
     for name, seg in zip(recording.rig.names, segs, strict=True):
         written.append(write_npz(args.out / f"masks_{name}.npz", masks=seg.masks))
         print(f"{name}: levels {seg.levels} in windows {seg.windows}, "

@@ -1,6 +1,7 @@
 """The whole pipeline as a user runs it: `octojax demo`, `track`, `evaluate`, and the
 mistakes a user makes in a config."""
 
+import csv
 import json
 import shutil
 
@@ -200,3 +201,14 @@ def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path,
             assert masks[int(f), int(round(y)), int(round(x))]
         picture = (tmp_path / "seg" / f"pyramid_{name}.png").read_bytes()
         assert picture.startswith(b"\x89PNG")
+        # the level's segments, in video pixels: each click inside a chosen segment's box
+        with (tmp_path / "seg" / f"segments_{name}.csv").open() as fh:
+            rows = list(csv.DictReader(fh))
+        chosen = [r for r in rows if r["chosen"] == "1"]
+        assert 1 <= len(chosen) < len(rows)
+        for x, y, f in config.annotations[v].clicks:
+            assert any(float(r["x_min"]) - 4 <= x <= float(r["x_max"]) + 4
+                       and float(r["y_min"]) - 4 <= y <= float(r["y_max"]) + 4
+                       and float(r["frame_min"]) <= f <= float(r["frame_max"]) for r in chosen)
+        assert max(float(r["x_max"]) for r in rows) <= 639
+        assert max(float(r["y_max"]) for r in rows) <= 479

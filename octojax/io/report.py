@@ -4,6 +4,7 @@
 Files added to ``DIR``::
 
     pyramid_<camera>.png   when SWA made the silhouettes: the level used and its neighbours
+    segments_<camera>.csv  (``octojax segment``) the segments of that level: statistics, box
     overlay_<camera>.mp4   each view: frame, silhouette outline, 2D backbone base (blue) → tip
                            (red), invalid points as red crosses, a failed frame's reasons
     overlay_all.mp4        the views side by side
@@ -90,6 +91,63 @@ def write_pyramid_pictures(segmentations, names, out_dir: str | Path) -> list[Pa
         path = out / f"pyramid_{name}.png"
         if not cv2.imwrite(str(path), img):
             raise InputError(f"{path}: could not write the picture; is the folder writable?")
+        written.append(path)
+    return written
+
+
+SEGMENT_COLUMNS = ("segment", "chosen", "volume", "gamma", "intensity", "intensity_std", "x",
+                   "y", "frame", "spread_x", "spread_y", "spread_t", "vx", "vy", "x_min",
+                   "y_min", "frame_min", "x_max", "y_max", "frame_max")
+
+
+def _cell(value: float, fmt: str) -> str:
+    """A CSV cell: the number, or empty when it is not defined (NaN)."""
+    return "" if np.isnan(value) else format(value, fmt)
+
+
+def write_segment_tables(segmentations, names, out_dir: str | Path) -> list[Path]:
+    """``segments_<camera>.csv`` per view: one row per segment of the level used in the first
+    window segmented (the one ``pyramid_<camera>.png`` shows; :func:`octojax.segment.segments`)
+    — whether the silhouette holds it (``chosen``: it holds a click), its volume (voxels of
+    the pyramid), saliency Γ and, over its voxels (empty when it has none), the mean and
+    standard deviation of the intensity, centroid and spread (standard deviation) in video
+    pixels and frames, velocity (video pixels per frame; empty for a segment in one frame)
+    and bounding box (its first and last pixel and frame). Returns the paths."""
+    import csv
+
+    from octojax.segment import segments
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, seg in zip(names, segmentations, strict=True):
+        pyr = seg.pyramid
+        (h, w), (H, W) = pyr.shape[1:], seg.masks.shape[1:]
+        sx, sy = (w - 1) / max(W - 1, 1), (h - 1) / max(H - 1, 1)
+        start = seg.windows[seg.first][0]
+        table = segments(pyr, seg.levels[seg.first])
+        xi, yi, fi = (np.round(seg.clicks[:, c]).astype(int) for c in range(3))
+        chosen = np.zeros(len(table.volume), bool)
+        chosen[table.labels[fi, yi, xi]] = True
+        to_video = np.array([1 / sx, 1 / sy, 1.0])
+        centroid = table.centroid * to_video + [0, 0, start]
+        box = table.box.astype(float) - [0, 0, 0, 1, 1, 1]  # the last voxels, not stops
+        box[:, [0, 3]] /= sx
+        box[:, [1, 4]] /= sy
+        box[:, [2, 5]] += start
+        path = out / f"segments_{name}.csv"
+        with path.open("w", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(SEGMENT_COLUMNS)
+            for k in range(len(table.volume)):
+                wr.writerow([k, int(chosen[k]), _cell(table.volume[k], ".1f"),
+                             _cell(table.gamma[k], ".4g"), _cell(table.intensity[k], ".4f"),
+                             _cell(table.intensity_std[k], ".4f"),
+                             *(_cell(v, ".2f") for v in centroid[k]),
+                             *(_cell(v, ".2f") for v in table.spread[k] * to_video),
+                             *(_cell(v, ".3f") for v in table.velocity[k] * to_video[:2]),
+                             *(_cell(v, ".1f") if table.box[k, 0] >= 0 else ""
+                               for v in box[k])])
         written.append(path)
     return written
 

@@ -17,12 +17,14 @@ from octojax.segment.graph import FEATURES, Graph, dense_weights, voxel_graph
 from octojax.segment.pyramid import (
     Level,
     Pyramid,
+    Segments,
     SWAParams,
     auto_level,
     build_pyramid,
     labels,
     level_labels,
     propose_level,
+    segments,
     silhouettes,
 )
 from octojax.segment.video import (
@@ -39,6 +41,7 @@ __all__ = [
     "Level",
     "Pyramid",
     "SWAParams",
+    "Segments",
     "SegmentationParams",
     "VideoSegmentation",
     "auto_level",
@@ -52,6 +55,7 @@ __all__ = [
     "propose_level",
     "saliency",
     "segment_video",
+    "segments",
     "segmentation_params",
     "select_seeds",
     "silhouettes",

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from scipy import sparse
+from scipy import ndimage, sparse
 
 from octojax.errors import InputError
 from octojax.segment.coarsen import (
@@ -279,6 +279,75 @@ def labels(pyramid: Pyramid, level: int, d1: float = SHARPEN) -> np.ndarray:
     threads = _label_threads(T * H * W)
     with ThreadPoolExecutor(threads) as pool:
         return _top_down(pyramid, level, None, d1, pool, threads).reshape(T, H, W)
+
+
+@dataclass(frozen=True)
+class Segments:
+    """The K segments of one level of a pyramid (§3.1), as :func:`segments` returns them.
+
+    labels (T, H, W) int32: each voxel's segment (hard, top-down: :func:`labels`). From the
+    aggregates (soft memberships, Σ_i P_iK V_i): ``volume`` (K,) voxels and ``gamma`` (K,)
+    the saliency Γ (cut / internal coupling; low: salient). From the voxels labelled K
+    (``size`` (K,) their number; segments without voxels — a coarse aggregate can lose
+    every voxel to stronger ones — have NaN statistics and a box of −1): ``intensity``,
+    ``intensity_std`` (K,) the mean and standard deviation of the intensity; ``centroid``
+    (K, 3) and ``spread`` (K, 3) the mean and standard deviation of (x, y, t) in pixels and
+    frames; ``velocity`` (K, 2) px/frame, the least-squares slope of x and y on t (the
+    space-time second moments; NaN for a segment in one frame); ``box`` (K, 6) int, the
+    bounding box ``x0, y0, t0, x1, y1, t1`` (stops exclusive)."""
+
+    labels: np.ndarray
+    volume: np.ndarray
+    gamma: np.ndarray
+    size: np.ndarray
+    intensity: np.ndarray
+    intensity_std: np.ndarray
+    centroid: np.ndarray
+    spread: np.ndarray
+    velocity: np.ndarray
+    box: np.ndarray
+
+
+def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Segments:
+    """The segments of ``level`` ≥ 1 with their statistics and bounding boxes
+    (:class:`Segments`); ``lab``: the level's labels if already made (:func:`labels`).
+    *(The second moments come from the hard labels, on demand, not carried up as aggregate
+    features: no re-weighting uses them — one by the velocity they give was tried and made
+    the clicked segment worse, README — and six more feature columns made every pyramid
+    10–20 % slower.)*"""
+    if not 1 <= level <= pyramid.n_levels:
+        raise InputError(f"`level` must be in [1, {pyramid.n_levels}]; got {level}.")
+    if pyramid.volume is None:
+        raise InputError("the pyramid keeps no volume; build it with build_pyramid.")
+    T, H, W = pyramid.shape
+    lab = labels(pyramid, level) if lab is None else np.asarray(lab)
+    if lab.shape != (T, H, W):
+        raise InputError(f"`lab` must have the pyramid's shape {(T, H, W)}; got {lab.shape}.")
+    lv = pyramid.levels[level - 1]
+    K, flat = lv.n, lab.ravel()
+    size = np.bincount(flat, minlength=K)[:K].astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        def mean(q):  # per segment, over its voxels (NaN where none)
+            return np.bincount(flat, weights=q, minlength=K)[:K] / size
+
+        # coordinates from the volume's centre, so the moments keep their precision
+        t, y, x = (c.ravel() - (n - 1) / 2 for c, n in
+                   zip(np.indices((T, H, W), dtype=np.float64), (T, H, W), strict=True))
+        I = pyramid.volume.ravel().astype(np.float64)
+        m = np.stack([mean(q) for q in (x, y, t)], axis=1)
+        var = np.stack([mean(q * q) for q in (x, y, t)], axis=1) - m**2
+        var_i = mean(I * I) - mean(I) ** 2
+        vt = np.where(var[:, 2] > 1e-9, var[:, 2], np.nan)
+        velocity = np.stack([mean(x * t) - m[:, 0] * m[:, 2],
+                             mean(y * t) - m[:, 1] * m[:, 2]], axis=1) / vt[:, None]
+    box = np.full((K, 6), -1, np.int64)
+    for k, sl in enumerate(ndimage.find_objects(lab + 1, max_label=K)):
+        if sl is not None:
+            (t0, t1), (y0, y1), (x0, x1) = ((a.start, a.stop) for a in sl)
+            box[k] = (x0, y0, t0, x1, y1, t1)
+    return Segments(lab, lv.volume[:K], lv.gamma[:K], size, mean(I),
+                    np.sqrt(np.maximum(var_i, 0.0)), m + (np.array([W, H, T]) - 1) / 2,
+                    np.sqrt(np.maximum(var, 0.0)), velocity, box)
 
 
 def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:

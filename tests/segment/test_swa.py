@@ -364,3 +364,42 @@ def test_sharpening_keeps_rows_strongest_and_empty_rows_empty():
     assert np.allclose(S.sum(axis=1)[~empty], 1)
     full = np.nonzero(~empty)[0]
     assert np.array_equal(_strongest(S[full]), _strongest(M[full]))
+
+
+def test_segment_statistics_moments_and_boxes(pyramid):
+    """:func:`segments`: each segment's statistics over its voxels, direct here; the moving
+    block's segment moves at the block's velocity; every segment's voxels are in its box."""
+    from octojax.segment import auto_level, segments
+
+    pyr, vol, truth = pyramid
+    level = auto_level(pyr, [[6, 8, 0]])
+    seg = segments(pyr, level)
+    assert np.array_equal(seg.labels, labels(pyr, level))
+    assert seg.volume.sum() == pytest.approx(vol.size, rel=1e-5)
+    assert seg.size.sum() == vol.size
+    K = seg.labels[0, 8, 6]
+    # the block moves 2 px per frame to the right; its segment is the block (IoU > 0.9)
+    assert seg.velocity[K] == pytest.approx([2.0, 0.0], abs=0.3)
+    assert seg.intensity[K] == pytest.approx(0.8, abs=0.05)
+    bt, by, bx = np.nonzero(truth)
+    assert seg.centroid[K] == pytest.approx([bx.mean(), by.mean(), bt.mean()], abs=0.5)
+    for k in range(len(seg.box)):
+        tt, yy, xx = np.nonzero(seg.labels == k)
+        if not len(tt):
+            assert seg.box[k].tolist() == [-1] * 6 and np.isnan(seg.intensity[k])
+            continue
+        assert seg.box[k].tolist() == [xx.min(), yy.min(), tt.min(), xx.max() + 1,
+                                       yy.max() + 1, tt.max() + 1]
+        assert seg.size[k] == len(tt)
+        values = vol[tt, yy, xx]
+        assert seg.intensity[k] == pytest.approx(values.mean())
+        assert seg.intensity_std[k] == pytest.approx(values.std(), abs=1e-9)
+        assert seg.centroid[k] == pytest.approx([xx.mean(), yy.mean(), tt.mean()])
+        assert seg.spread[k] == pytest.approx([xx.std(), yy.std(), tt.std()], abs=1e-9)
+        if np.ptp(tt):
+            assert seg.velocity[k] == pytest.approx(
+                [np.polyfit(tt, xx, 1)[0], np.polyfit(tt, yy, 1)[0]], abs=1e-9)
+        else:
+            assert np.isnan(seg.velocity[k]).all()
+    with pytest.raises(InputError, match="level"):
+        segments(pyr, 0)
