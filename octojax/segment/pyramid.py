@@ -336,7 +336,8 @@ def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Seg
         I = pyramid.volume.ravel().astype(np.float64)
         m = np.stack([mean(q) for q in (x, y, t)], axis=1)
         var = np.stack([mean(q * q) for q in (x, y, t)], axis=1) - m**2
-        var_i = mean(I * I) - mean(I) ** 2
+        intensity = mean(I)
+        var_i = mean(I * I) - intensity**2
         vt = np.where(var[:, 2] > 1e-9, var[:, 2], np.nan)
         velocity = np.stack([mean(x * t) - m[:, 0] * m[:, 2],
                              mean(y * t) - m[:, 1] * m[:, 2]], axis=1) / vt[:, None]
@@ -345,7 +346,7 @@ def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Seg
         if sl is not None:
             (t0, t1), (y0, y1), (x0, x1) = ((a.start, a.stop) for a in sl)
             box[k] = (x0, y0, t0, x1, y1, t1)
-    return Segments(lab, lv.volume[:K], lv.gamma[:K], size, mean(I),
+    return Segments(lab, lv.volume[:K], lv.gamma[:K], size, intensity,
                     np.sqrt(np.maximum(var_i, 0.0)), m + (np.array([W, H, T]) - 1) / 2,
                     np.sqrt(np.maximum(var, 0.0)), velocity, box)
 
