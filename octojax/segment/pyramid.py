@@ -225,28 +225,37 @@ def _scattered(M: sparse.csr_array, rows: np.ndarray, n: int) -> sparse.csr_arra
     return sparse.csr_array((M.data, M.indices, indptr), shape=(n, M.shape[1]))
 
 
-def _top_down(pyramid: Pyramid, level: int, voxels, d1: float,
+def _restricted(pyramid: Pyramid, voxels) -> tuple[list, list]:
+    """The rows that ``voxels`` (flat indices) reach at each level below the top, and each
+    level's P restricted to them: ``(Ps, reach)`` with ``Ps[r] = P_{r+1}[reach[r]]``, made
+    once for every level's labels (:func:`level_labels`)."""
+    reach = [np.asarray(voxels, np.int64).ravel()]
+    for lv in pyramid.levels[:-1]:
+        reach.append(np.unique(lv.P[reach[-1]].indices))
+    return [lv.P[rows] for lv, rows in zip(pyramid.levels, reach[:pyramid.n_levels],
+                                           strict=True)], reach
+
+
+def _top_down(pyramid: Pyramid, level: int, sub, d1: float,
               pool: ThreadPoolExecutor, threads: int) -> np.ndarray:
-    """Hard labels (n,) int32 at ``level`` ≥ 1 of ``voxels`` (flat indices; None: every
-    voxel): M_{s−1} = sharpen(P_s), M_r = sharpen(P_{r+1} M_{r+1}) for r = s − 2 … 1, and a
-    voxel's label is the strongest entry of its row of P_1 M_1 (sharpening keeps a row's
-    strongest entry, so the last one is not needed). For a few voxels only the rows of the
-    nodes they reach are multiplied, at their places in each level (the same sums)."""
+    """Hard labels (n,) int32 at ``level`` ≥ 1 of every voxel (``sub`` None) or of the voxels
+    ``sub = _restricted(pyramid, voxels)`` holds: M_{s−1} = sharpen(P_s), M_r =
+    sharpen(P_{r+1} M_{r+1}) for r = s − 2 … 1, and a voxel's label is the strongest entry of
+    its row of P_1 M_1 (sharpening keeps a row's strongest entry, so the last one is not
+    needed). For some voxels only the rows of the nodes they reach are multiplied, at their
+    places in each level (the same sums)."""
     T, H, W = pyramid.shape
-    Ps = [lv.P for lv in pyramid.levels[:level]]
-    if voxels is None:
+    if sub is None:
+        Ps, reach = [lv.P for lv in pyramid.levels[:level]], None
         Ps[0] = Ps[0][:T * H * W]
-    else:  # each level's rows that the voxels reach
-        reach = [np.asarray(voxels, np.int64).ravel()]
-        for P in Ps[:-1]:
-            reach.append(np.unique(P[reach[-1]].indices))
-        Ps = [P[rows] for P, rows in zip(Ps, reach, strict=True)]
+    else:
+        Ps, reach = sub[0][:level], sub[1]
     M = None  # level r + 1's memberships (None: level s's own, the identity)
     for r in range(level - 1, 0, -1):
         parts = _in_blocks(lambda B, M=M: _sharpened(B if M is None else B @ M, d1), Ps[r],
                            pool, threads)
         M = parts[0] if len(parts) == 1 else sparse.vstack(parts, format="csr")
-        if voxels is not None:
+        if reach is not None:
             M = _scattered(M, reach[r], pyramid.levels[r].P.shape[0])
     return np.concatenate(_in_blocks(lambda B: _strongest(B if M is None else B @ M),
                                      Ps[0], pool, threads))
@@ -263,10 +272,11 @@ def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
     indices into the (T, H, W) volume; default every voxel, in order): the strongest of each
     voxel's top-down memberships ``P1 sharpen(P2 sharpen(… sharpen(Ps)))`` (§3.1)."""
     n = int(np.prod(pyramid.shape)) if voxels is None else np.asarray(voxels).size
+    sub = None if voxels is None else _restricted(pyramid, voxels)
     threads = _label_threads(n)
     with ThreadPoolExecutor(threads) as pool:
         for s in range(1, pyramid.n_levels + 1):
-            yield _top_down(pyramid, s, voxels, d1, pool, threads)
+            yield _top_down(pyramid, s, sub, d1, pool, threads)
 
 
 def labels(pyramid: Pyramid, level: int, d1: float = SHARPEN) -> np.ndarray:

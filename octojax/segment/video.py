@@ -145,8 +145,8 @@ def segment_video(video, clicks, level: int | str = "auto",
         if inside.any():
             s = auto_level(pyr, local) if level == "auto" else min(int(level), pyr.n_levels)
             lab = labels(pyr, s)
-            ids = _clicked(lab, local) | (_carried(lab, soft[a:b], known) if known.any()
-                                          else set())
+            ids = _clicked(lab, local) | (_carried(lab[known], soft[a:b][known])
+                                          if known.any() else set())
         else:
             s, ids, lab = _best_carried(pyr, soft[a:b], known)
         soft[a:b][~known] = np.isin(lab, sorted(ids))[~known]
@@ -166,11 +166,11 @@ def _clicked(lab: np.ndarray, clicks: np.ndarray) -> set[int]:
     return set(lab[fi, yi, xi].tolist())
 
 
-def _carried(lab: np.ndarray, previous: np.ndarray, known: np.ndarray) -> set[int]:
-    """Segments lying at least half inside the ``previous`` silhouette over the ``known``
-    frames (those a neighbouring window already segmented)."""
-    seen = lab[known].ravel()
-    share = np.bincount(seen, previous[known].ravel()) / np.maximum(np.bincount(seen), 1)
+def _carried(lab: np.ndarray, previous: np.ndarray) -> set[int]:
+    """Segments lying at least half inside the ``previous`` silhouette, given the labels and
+    the silhouette over the frames a neighbouring window already segmented."""
+    seen = lab.ravel()
+    share = np.bincount(seen, previous.ravel()) / np.maximum(np.bincount(seen), 1)
     return set(np.nonzero(share >= 0.5)[0].tolist())
 
 
@@ -179,19 +179,23 @@ def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray
     """A window without clicks: the coarsest level whose carried segments match the
     neighbour's silhouette over the shared frames nearly as well (IoU ≥ 0.8 × the best) as
     any level's — fine levels match the shared frames closely but barely reach the new ones.
-    Returns the level, the segment ids and the level's labels."""
+    The levels are compared on the shared frames' labels alone (a quarter of a default
+    window's voxels); only the chosen level is labelled throughout. Returns the level, the
+    segment ids and the level's labels."""
+    T, H, W = pyr.shape
+    shared = (np.flatnonzero(known)[:, None] * (H * W) + np.arange(H * W)).ravel()
+    prev = previous[known].ravel()
     found = []  # those that can still be chosen: IoU ≥ 0.8 × the best so far
-    for s, lab in enumerate(level_labels(pyr), 1):
-        lab = lab.reshape(pyr.shape)
-        ids = _carried(lab, previous, known)
+    for s, lab in enumerate(level_labels(pyr, shared), 1):
+        ids = _carried(lab, prev)
         if ids:
-            sil = np.isin(lab[known], sorted(ids))
-            iou = (sil & previous[known]).sum() / max((sil | previous[known]).sum(), 1)
-            found.append((iou, s, ids, lab))
+            sil = np.isin(lab, sorted(ids))
+            iou = (sil & prev).sum() / max((sil | prev).sum(), 1)
+            found.append((iou, s, ids))
             best = max(f[0] for f in found)
             found = [f for f in found if f[0] >= 0.8 * best]
     if not found:
         raise InputError("a window without clicks has no segment inside the neighbouring "
                          "window's silhouette; add a click in it, or use longer windows.")
-    _, s, ids, lab = max(found, key=lambda f: f[1])
-    return s, ids, lab
+    _, s, ids = max(found, key=lambda f: f[1])
+    return s, ids, labels(pyr, s)
