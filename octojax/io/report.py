@@ -115,7 +115,7 @@ def write_segment_tables(segmentations, names, out_dir: str | Path) -> list[Path
     and bounding box (its first and last pixel and frame). Returns the paths."""
     import csv
 
-    from octojax.segment import segments
+    from octojax.segment import clicked_segments, segments
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -126,9 +126,8 @@ def write_segment_tables(segmentations, names, out_dir: str | Path) -> list[Path
         sx, sy = (w - 1) / max(W - 1, 1), (h - 1) / max(H - 1, 1)
         start = seg.windows[seg.first][0]
         table = segments(pyr, seg.levels[seg.first])
-        xi, yi, fi = (np.round(seg.clicks[:, c]).astype(int) for c in range(3))
         chosen = np.zeros(len(table.volume), bool)
-        chosen[table.labels[fi, yi, xi]] = True
+        chosen[clicked_segments(table.labels, seg.clicks)] = True
         to_video = np.array([1 / sx, 1 / sy, 1.0])
         centroid = table.centroid * to_video + [0, 0, start]
         box = table.box.astype(float) - [0, 0, 0, 1, 1, 1]  # the last voxels, not stops

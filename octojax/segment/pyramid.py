@@ -368,11 +368,18 @@ def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
     clicks = np.asarray(clicks, float).reshape(-1, 3)
     if len(clicks) == 0:
         raise InputError("`clicks` is empty; click at least one point inside the arm.")
-    xi, yi, fi = (np.round(clicks[:, k]).astype(int) for k in range(3))
+    xi, yi, fi = np.round(clicks).astype(int).T
     if np.any((xi < 0) | (xi >= W) | (yi < 0) | (yi >= H) | (fi < 0) | (fi >= T)):
         raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {clicks.tolist()}.")
     lab = labels(pyramid, level)
-    return np.isin(lab, np.unique(lab[fi, yi, xi]))
+    return np.isin(lab, clicked_segments(lab, clicks))
+
+
+def clicked_segments(lab: np.ndarray, clicks) -> np.ndarray:
+    """The ids (sorted, unique) of the segments of labels ``lab`` (T, H, W) under the clicks
+    (K, 3) = (x, y, frame), each rounded to its voxel."""
+    xi, yi, fi = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int).T
+    return np.unique(lab[fi, yi, xi])
 
 
 def auto_level(pyramid: Pyramid, clicks, max_share: float = 0.5) -> int:

@@ -23,6 +23,7 @@ from octojax.segment.pyramid import (
     SWAParams,
     auto_level,
     build_pyramid,
+    clicked_segments,
     labels,
     level_labels,
 )
@@ -145,8 +146,9 @@ def segment_video(video, clicks, level: int | str = "auto",
         if inside.any():
             s = auto_level(pyr, local) if level == "auto" else min(int(level), pyr.n_levels)
             lab = labels(pyr, s)
-            ids = _clicked(lab, local) | (_carried(lab[known], soft[a:b][known])
-                                          if known.any() else set())
+            ids = set(clicked_segments(lab, local).tolist())
+            if known.any():
+                ids |= _carried(lab[known], soft[a:b][known])
         else:
             s, ids, lab = _best_carried(pyr, soft[a:b], known)
         soft[a:b][~known] = np.isin(lab, sorted(ids))[~known]
@@ -159,11 +161,6 @@ def segment_video(video, clicks, level: int | str = "auto",
             progress("segmentation windows", step + 1, len(spans))
     return VideoSegmentation(upscale(soft, (W, H)), levels, spans, n_segments, k0, first_pyramid,
                              first_clicks)
-
-
-def _clicked(lab: np.ndarray, clicks: np.ndarray) -> set[int]:
-    xi, yi, fi = (np.round(clicks[:, c]).astype(int) for c in range(3))
-    return set(lab[fi, yi, xi].tolist())
 
 
 def _carried(lab: np.ndarray, previous: np.ndarray) -> set[int]:
