@@ -117,11 +117,12 @@ class View:
 
     def chosen(self, level: int, clicks: np.ndarray) -> list[int]:
         """Segment ids at ``level`` that hold a click of the shown window."""
+        from octojax.segment import clicked_segments
+
         loc = self.local(clicks)
         if not len(loc):
             return []
-        lab = self.labels(level)
-        return sorted(set(lab[loc[:, 2], loc[:, 1], loc[:, 0]].tolist()))
+        return clicked_segments(self.labels(level), loc).tolist()
 
 
 def _points(value, ncols: int, what: str) -> np.ndarray:
