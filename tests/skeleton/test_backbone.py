@@ -1,11 +1,13 @@
 """Ordered backbone curves (paper §3.2.2): accuracy on the synthetic benchmark, clutter,
-real worm silhouettes, flags, and vmap/jit consistency."""
+real worm silhouettes, flags, vmap/jit consistency, and the walk at dead ends."""
 
 
 import logging
+import math
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import skimage.measure
@@ -165,3 +167,43 @@ def test_worm_backbones_inside_end_to_end_and_stable(shared_data):
     ok = ~coiled[1:] & ~coiled[:-1]
     change = np.linalg.norm(curves[1:] - curves[:-1], axis=-1).mean(-1)[ok]
     assert np.percentile(change, 95) <= 3.0  # no jumps, and no head/tail flips
+
+
+def _walk_line(points, band=(15, 25), size=(40, 80)):
+    """Walk `_walk` from the first two of ``points`` (x, y) through a silhouette band of rows
+    ``band``; returns the walked points (in order) and whether a gap was bridged."""
+    from octojax.skeleton.backbone import _walk
+
+    params = BackboneParams()
+    R = math.ceil(params.gap_dist)
+    H, W = size
+    pts = np.asarray(points, np.int32)
+    index = np.full((H + 2 * R, W + 2 * R), -1, np.int32)
+    index[pts[:, 1] + R, pts[:, 0] + R] = np.arange(len(pts))
+    inside = np.zeros_like(index, bool)
+    inside[band[0] + R:band[1] + R, R:W + R] = True
+    path, count, _, gap = _walk(0, 1, jnp.zeros(len(pts), bool), jnp.asarray(pts),
+                                jnp.asarray(index), jnp.asarray(inside), params)
+    return [tuple(pts[k]) for k in np.asarray(path)[:int(count)]], bool(gap)
+
+
+def test_dead_end_steps_back_and_bridges_along_the_stroke():
+    # a stroke along y = 20 with a 7 px gap after x = 36, where a 3-point stub turns off at
+    # 45°: the walk runs into the stub, finds nothing ahead of its end within gap_turn, and
+    # must step back (history = 3 points) and bridge from the stroke to x = 44 — without the
+    # stub's points on the curve
+    main = [(x, 20) for x in range(5, 37)] + [(x, 20) for x in range(44, 71)]
+    stub = [(37, 19), (38, 18), (39, 17)]
+    walked, gap = _walk_line(main + stub)
+    assert gap
+    assert walked == main
+    assert not set(stub) & set(walked)
+
+
+def test_no_bridge_back_at_the_true_end():
+    # the stroke ends at x = 40; a point left beside it (39, 21) lies within gap_turn of the
+    # stroke seen from 3 points back, but not farther ahead than the end: the walk stops
+    main = [(x, 20) for x in range(5, 41)]
+    walked, gap = _walk_line(main + [(39, 21)])
+    assert walked == main
+    assert not gap
