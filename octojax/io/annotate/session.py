@@ -319,8 +319,7 @@ class AnnotationSession:
                       "segmentation": "swa" if view.pyramid is not None else "masks",
                       "n_levels": view.n_levels}
                 if view.small is not None:
-                    d |= {"small": [view.small.shape[2], view.small.shape[1]],
-                          "sx": view.sx, "sy": view.sy}
+                    d |= {"sx": view.sx, "sy": view.sy}  # video pixels → the pyramid's
             out.append(d)
         return {"config": str(self.path), "views": out, "warnings": self.warnings}
 
