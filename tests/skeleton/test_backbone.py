@@ -21,7 +21,7 @@ from octojax.skeleton import (
     trace_backbone,
     track_backbones,
 )
-from octojax.skeleton.backbone import pad_polygon
+from octojax.skeleton.backbone import _walk, pad_polygon
 from octojax.synth.clutter import add_clutter
 from octojax.synth.scene import make_scene
 
@@ -172,8 +172,6 @@ def test_worm_backbones_inside_end_to_end_and_stable(shared_data):
 def _walk_line(points, band=(15, 25), size=(40, 80)):
     """Walk `_walk` from the first two of ``points`` (x, y) through a silhouette band of rows
     ``band``; returns the walked points (in order) and whether a gap was bridged."""
-    from octojax.skeleton.backbone import _walk
-
     params = BackboneParams()
     R = math.ceil(params.gap_dist)
     H, W = size
