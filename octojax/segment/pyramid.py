@@ -334,23 +334,27 @@ def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Seg
     if lab.shape != (T, H, W):
         raise InputError(f"`lab` must have the pyramid's shape {(T, H, W)}; got {lab.shape}.")
     lv = pyramid.levels[level - 1]
-    K, flat = lv.n, lab.ravel()
-    size = np.bincount(flat, minlength=K)[:K].astype(float)
+    K = lv.n
+    # sums per segment of 1, x, y, x², y², I, I², and x·t, y·t, t, t² from them: one frame
+    # at a time (memory one frame's, not the video's float64 copies), coordinates from the
+    # volume's centre so the moments keep their precision
+    y, x = (c.ravel() - (n - 1) / 2 for c, n in
+            zip(np.indices((H, W), dtype=np.float64), (H, W), strict=True))
+    sums = np.zeros((11, K))
+    for f in range(T):
+        lf, I = lab[f].ravel(), pyramid.volume[f].ravel().astype(np.float64)
+        per = [np.bincount(lf, weights=q, minlength=K)[:K]
+               for q in (None, x, y, x * x, y * y, I, I * I)]
+        t = f - (T - 1) / 2
+        sums += np.stack(per + [t * per[1], t * per[2], t * per[0], t * t * per[0]])
+    size = sums[0]
     with np.errstate(invalid="ignore", divide="ignore"):
-        def mean(q):  # per segment, over its voxels (NaN where none)
-            return np.bincount(flat, weights=q, minlength=K)[:K] / size
-
-        # coordinates from the volume's centre, so the moments keep their precision
-        t, y, x = (c.ravel() - (n - 1) / 2 for c, n in
-                   zip(np.indices((T, H, W), dtype=np.float64), (T, H, W), strict=True))
-        I = pyramid.volume.ravel().astype(np.float64)
-        m = np.stack([mean(q) for q in (x, y, t)], axis=1)
-        var = np.stack([mean(q * q) for q in (x, y, t)], axis=1) - m**2
-        intensity = mean(I)
-        var_i = mean(I * I) - intensity**2
-        vt = np.where(var[:, 2] > 1e-9, var[:, 2], np.nan)
-        velocity = np.stack([mean(x * t) - m[:, 0] * m[:, 2],
-                             mean(y * t) - m[:, 1] * m[:, 2]], axis=1) / vt[:, None]
+        sx, sy, sxx, syy, si, sii, sxt, syt, st, stt = sums[1:] / size
+    m = np.stack([sx, sy, st], axis=1)
+    var = np.stack([sxx, syy, stt], axis=1) - m**2
+    intensity, var_i = si, sii - si**2
+    vt = np.where(var[:, 2] > 1e-9, var[:, 2], np.nan)
+    velocity = np.stack([sxt - sx * st, syt - sy * st], axis=1) / vt[:, None]
     box = np.full((K, 6), -1, np.int64)
     for k, sl in enumerate(ndimage.find_objects(lab + 1, max_label=K)):
         if sl is not None:
