@@ -351,11 +351,21 @@ def cmd_segment(args) -> int:
 
     config = load_config(args.config)
     recording = load_recording(config)
-    segs = segment_views(config, recording, _Progress())
-    written = write_pyramid_pictures(segs, recording.rig.names, args.out)
-    written += write_segment_tables(segs, recording.rig.names, args.out)
-    for name, seg in zip(recording.rig.names, segs, strict=True):
-        written.append(write_npz(args.out / f"masks_{name}.npz", masks=seg.masks))
+    names, saved = recording.rig.names, []
+
+    def save(v, seg):  # each view's silhouettes as soon as they are made
+        saved.append(write_npz(args.out / f"masks_{names[v]}.npz", masks=seg.masks))
+
+    try:
+        segs = segment_views(config, recording, _Progress(), done=save)
+    except InputError as e:
+        if not saved:
+            raise
+        raise InputError(f"{e}\n(the views segmented before it are written: "
+                         f"{', '.join(str(p) for p in saved)})") from None
+    written = saved + write_pyramid_pictures(segs, names, args.out)
+    written += write_segment_tables(segs, names, args.out)
+    for name, seg in zip(names, segs, strict=True):
         print(f"{name}: levels {seg.levels} in windows {seg.windows}, "
               f"{seg.n_segments} segments chosen, silhouettes in "
               f"{100 * seg.masks.any(axis=(1, 2)).mean():.0f}% of frames")

@@ -282,10 +282,12 @@ def load_silhouettes(config: Config, recording: Recording, progress: Progress | 
     return np.stack([seg.masks for seg in segment_views(config, recording, progress)])
 
 
-def segment_views(config: Config, recording: Recording, progress: Progress | None = None
-                  ) -> list:
+def segment_views(config: Config, recording: Recording, progress: Progress | None = None,
+                  done=None) -> list:
     """SWA (§3.1) on each view's video from its annotation's level and clicks: one
-    :class:`~octojax.segment.VideoSegmentation` per view."""
+    :class:`~octojax.segment.VideoSegmentation` per view. ``done(v, segmentation)``, if
+    given, is called as each view is finished (to save it before the next view, which may
+    fail)."""
     from octojax.segment import segment_video, segmentation_params
 
     params = segmentation_params(config.segmentation)
@@ -304,6 +306,8 @@ def segment_views(config: Config, recording: Recording, progress: Progress | Non
     for v, note in enumerate(config.annotations):
         clicks = np.asarray(note.clicks, float) - [0.0, 0.0, recording.start]
         out.append(segment_video(recording.videos[v], clicks, note.level, params))
+        if done is not None:
+            done(v, out[-1])
         if progress is not None:
             progress("SWA segmentation", v + 1, len(config.annotations))
     return out

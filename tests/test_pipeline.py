@@ -184,6 +184,34 @@ def test_refine_command_writes_a_calibration_and_a_report(demo, tmp_path, capsys
     assert np.all(np.isfinite(np.asarray(refined.cameras.focal)))
 
 
+def test_segment_command_keeps_the_views_done_when_a_later_one_fails(demo, tmp_path,
+                                                                     monkeypatch, capsys):
+    """`octojax segment`: a view that fails after another was segmented leaves the first
+    view's silhouettes written, and the error says where."""
+    import octojax.segment as segment
+
+    def swa(doc, scene):
+        doc["segmentation"].remove("masks")
+        doc["segmentation"]["scale"] = 0.25
+
+    cfg = _edit(demo, tmp_path, swa)
+    real, calls = segment.segment_video, []
+
+    def second_fails(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise InputError("frames 0–4 do not coarsen")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(segment, "segment_video", second_fails)
+    assert main(["segment", str(cfg), "--out", str(tmp_path / "seg")]) == 2
+    err = capsys.readouterr().err
+    assert "do not coarsen" in err and "masks_cam0.npz" in err
+    masks = read_npz(tmp_path / "seg" / "masks_cam0.npz")["masks"]
+    assert masks.shape == (4, 480, 640) and masks.any()
+    assert not (tmp_path / "seg" / "masks_cam1.npz").exists()
+
+
 def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path, capsys):
     """`octojax segment`: SWA from the config's clicks (here at a quarter of the size)."""
     def swa(doc, scene):
