@@ -59,6 +59,15 @@ def _check_silhouettes(silhouettes) -> np.ndarray:
     return silhouettes.astype(bool, copy=False)
 
 
+def _frame_range(frames, T: int) -> tuple[int, int]:
+    """``frames`` (start, stop) checked against T frames; None: all of them."""
+    start, stop = (0, T) if frames is None else (int(frames[0]), int(frames[1]))
+    if not 0 <= start < stop <= T:
+        raise InputError(f"`frames` must be (start, stop) with 0 ≤ start < stop ≤ {T}; got"
+                         f" {frames}.")
+    return start, stop
+
+
 def _sample(T: int, n: int) -> np.ndarray:
     """Up to n frame indices evenly spaced over [0, T), first and last included."""
     return np.unique(np.round(np.linspace(0, T - 1, max(min(n, T), 1))).astype(int))
@@ -176,8 +185,10 @@ def composite(video, n_frames: int = 8) -> np.ndarray:
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
-def motion_masks(video, threshold: float = _THRESHOLD) -> np.ndarray:
-    """Where each frame differs from the background: (T, H, W) bool.
+def motion_masks(video, threshold: float = _THRESHOLD,
+                 frames: tuple[int, int] | None = None) -> np.ndarray:
+    """Where each frame differs from the background: (T, H, W) bool, or (stop − start, H, W)
+    for the frames [start, stop) of ``frames`` (the background is still the whole video's).
 
     video : (T, H, W) float in [0, 1]. threshold : the weak hysteresis threshold in noise σ
     (the change of a frame, module docstring); a pixel is kept when its change exceeds it and it
@@ -191,9 +202,10 @@ def motion_masks(video, threshold: float = _THRESHOLD) -> np.ndarray:
     is change too; a change of light smooth over about 15 px (caustics, flicker) is not.
     """
     video = _check_video(video)
+    start, stop = _frame_range(frames, len(video))
     if not threshold > 0:
         raise InputError(f"`threshold` must be > 0 (noise σ); got {threshold}.")
-    return _masks(video, _background(video), range(len(video)), threshold)[0]
+    return _masks(video, _background(video), range(start, stop), threshold)[0]
 
 
 def propose_clicks(video, frames: tuple[int, int] | None = None, n: int = 3) -> np.ndarray:
@@ -225,10 +237,7 @@ def propose_clicks(video, frames: tuple[int, int] | None = None, n: int = 3) -> 
     """
     video = _check_video(video)
     T = len(video)
-    start, stop = (0, T) if frames is None else (int(frames[0]), int(frames[1]))
-    if not 0 <= start < stop <= T:
-        raise InputError(f"`frames` must be (start, stop) with 0 ≤ start < stop ≤ {T}; got"
-                         f" {frames}.")
+    start, stop = _frame_range(frames, T)
     if int(n) < 1:
         raise InputError(f"`n` (the most clicks) must be ≥ 1; got {n}.")
     background = _background(video)

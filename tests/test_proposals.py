@@ -116,6 +116,14 @@ def test_motion_masks_bad_input():
         motion_masks(np.zeros((3, 8, 8), np.uint8))
     with pytest.raises(InputError, match="threshold"):
         motion_masks(np.zeros((3, 8, 8)), threshold=0.0)
+    with pytest.raises(InputError, match="frames"):
+        motion_masks(np.zeros((3, 8, 8)), frames=(2, 4))
+
+
+def test_motion_masks_of_some_frames_are_those_of_the_whole_video(scenes):
+    """``frames``: only those frames' masks, against the whole video's background."""
+    video = scenes["reach"].videos[0]
+    assert np.array_equal(motion_masks(video, frames=(1, 3)), motion_masks(video)[1:3])
 
 
 # ----------------------------------------------------------------------------- clicks

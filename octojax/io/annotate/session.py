@@ -282,11 +282,11 @@ class AnnotationSession:
             prox, dist = propose_polygons(view.masks)
             return (ViewState(None, np.zeros((0, 3)), prox, dist),
                     "polygons proposed around the ends of the given silhouettes")
-        moving = motion_masks(view.video)
+        moving = motion_masks(view.video, frames=(a, b))  # the pyramid's window only
         clicks = propose_clicks(view.video, view.clickable) + [0.0, 0.0, view.start]
         small_motion = np.stack([cv2.resize(m.astype(np.uint8), view.small.shape[:0:-1],
                                             interpolation=cv2.INTER_NEAREST)
-                                 for m in moving[a:b]]).astype(bool)
+                                 for m in moving]).astype(bool)
         level = propose_level(view.pyramid, small_motion, view.local(clicks))
         clicks = np.round(clicks, 2)
         sil = upscale(np.isin(view.labels(level), view.chosen(level, clicks)), view.size)
