@@ -371,7 +371,7 @@ def cmd_segment(args) -> int:
               f"{100 * seg.masks.any(axis=(1, 2)).mean():.0f}% of frames")
     print("\nwrote:\n  " + "\n  ".join(str(p) for p in written))
     print("to track with these silhouettes, set in the config:\n  [segmentation]\n  masks = ["
-          + ", ".join(f'"{(args.out / f"masks_{n}.npz").resolve()}"' for n in recording.rig.names)
+          + ", ".join(f'"{(args.out / f"masks_{n}.npz").resolve()}"' for n in names)
           + "]")
     return 0
 

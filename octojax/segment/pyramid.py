@@ -340,13 +340,19 @@ def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Seg
     # volume's centre so the moments keep their precision
     y, x = (c.ravel() - (n - 1) / 2 for c, n in
             zip(np.indices((H, W), dtype=np.float64), (H, W), strict=True))
-    sums = np.zeros((11, K))
+    xx, yy = x * x, y * y
+    sums = np.zeros((11, K))  # accumulated in place: K may be millions at level 1
     for f in range(T):
         lf, I = lab[f].ravel(), pyramid.volume[f].ravel().astype(np.float64)
-        per = [np.bincount(lf, weights=q, minlength=K)[:K]
-               for q in (None, x, y, x * x, y * y, I, I * I)]
         t = f - (T - 1) / 2
-        sums += np.stack(per + [t * per[1], t * per[2], t * per[0], t * t * per[0]])
+        for k, q in enumerate((None, x, y, xx, yy, I, I * I)):
+            per = np.bincount(lf, weights=q, minlength=K)[:K]
+            sums[k] += per
+            if k == 0:
+                sums[9] += t * per
+                sums[10] += t * t * per
+            elif k <= 2:
+                sums[6 + k] += t * per
     size = sums[0]
     with np.errstate(invalid="ignore", divide="ignore"):
         sx, sy, sxx, syy, si, sii, sxt, syt, st, stt = sums[1:] / size
