@@ -14,6 +14,7 @@ host (:mod:`octojax.segment.pyramid`) picks bucketed sizes between levels.
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
@@ -21,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
+from scipy import sparse
 
 from octojax.errors import InputError
 from octojax.segment.graph import Graph
+from octojax.segment.host import host_threads, in_blocks, stacked
 
 _TINY = 1e-12
 _TIES = 1 - 1e-4  # relative slack of the drop test (float32 rounding is ~1e-7)
@@ -72,6 +75,11 @@ def _compress(keep, length: int, *arrays, fill=0):
     return tuple(jnp.full((length + 1,), fill, x.dtype).at[pos].set(x, mode="drop")[:length]
                  for x in arrays)
 
+
+GALERKIN_METHODS = ("auto", "scipy", "table")
+"""How :func:`galerkin_sums` sums Pᵀ W P."""
+
+_INDEXED = 2**31  # entries int32 positions index
 
 _STAGED = 1 << 20  # entries from which seed rounds and Galerkin inserts go in stages
 
@@ -222,6 +230,17 @@ def _left_align(cols, vals):
                                                                         mode="drop")
                   for x in (cols, vals))
     return cols.reshape(N, m), vals.reshape(N, m)
+
+
+def interpolation_matrix(P: Interpolation, n_coarse: int) -> sparse.csr_array:
+    """Host: P's padded rows as a CSR matrix (N, n_coarse) of their nonzero entries (32-bit
+    indices where they fit: scipy's products then run faster)."""
+    cols, vals = np.asarray(P.cols), np.asarray(P.vals)
+    nz = vals > 0
+    indptr = np.concatenate([[0], np.cumsum(np.sum(nz, axis=1))])
+    index = np.int32 if max(indptr[-1], n_coarse) < 2**31 else np.int64
+    return sparse.csr_array((vals[nz], cols[nz].astype(index), indptr.astype(index)),
+                            shape=(len(cols), n_coarse))
 
 
 def _pair_terms(graph: Graph, P: Interpolation):
@@ -448,9 +467,64 @@ def _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, n_valid, n_pairs: 
                  valid, vol, feats, diag, jnp.concatenate([c, c]), dropped)
 
 
+@jax.jit
+def _coupling_entries(graph: Graph):
+    """W as (row, column, coupling) entries (E + N,): every directed edge's plain coupling
+    (padding: (0, 0, 0)), then the internal couplings on the diagonal."""
+    i = jnp.arange(graph.n_nodes, dtype=jnp.int32)
+    return (jnp.concatenate([graph.src, i]), jnp.concatenate([graph.dst, i]),
+            jnp.concatenate([graph.plain, graph.internal]))
+
+
+def _scipy_pairs(graph: Graph, P_host: sparse.csr_array, n_coarse: int):
+    """Host: Pᵀ W P by scipy's sparse products, ``W P`` then ``Pᵀ (W P)`` (Gustavson's row
+    by row: a dense accumulator per row, no hashing), each in blocks of rows on threads.
+    Returns the entries K < L, in order, as ``lo, hi, weight`` padded to a bucketed length
+    (``lo`` −1 past them: one compilation for similar levels), and the diagonal
+    (n_coarse,), on the device. Each array is freed as soon as it is used up (level 1 of a
+    20 × 480 × 640 video holds ~50 M entries of each product)."""
+    N = graph.n_nodes
+    r, c, v = (np.asarray(x) for x in _coupling_entries(graph))  # views of the device's
+    W = sparse.coo_array((v, (r, c)), shape=(N, N)).tocsr()  # padding's zeros summed
+    del r, c, v
+    threads = host_threads(N)
+    with ThreadPoolExecutor(threads) as pool:
+        parts = in_blocks(lambda rows: rows @ P_host, W, pool, threads)
+        del W
+        WP = stacked(parts)
+        del parts
+        parts = in_blocks(lambda rows, B=WP: rows @ B, P_host.T.tocsr(), pool, threads)
+    del WP
+    firsts = np.cumsum([0] + [part.shape[0] for part in parts])  # each block's first row
+
+    def rows(k):
+        return np.repeat(np.arange(firsts[k], firsts[k + 1], dtype=np.int32),
+                         np.diff(parts[k].indptr))
+
+    upper = [rows(k) < part.indices for k, part in enumerate(parts)]
+    n_pairs = sum(int(np.count_nonzero(u)) for u in upper)
+    if n_pairs >= _INDEXED:
+        raise InputError(f"an SWA level has {n_pairs} coarse couplings, more than this "
+                         "implementation indexes (2³¹): segment in shorter time windows "
+                         "(`window`) or at a smaller `scale`.")
+    size = bucket(n_pairs, 1 << 12, fine=True)
+    lo, hi = np.full(size, -1, np.int32), np.zeros(size, np.int32)
+    weight, diag = np.zeros(size, parts[0].dtype), np.zeros(n_coarse, parts[0].dtype)
+    at = 0
+    for k, part in enumerate(parts):
+        up, n = upper[k], int(np.count_nonzero(upper[k]))
+        lo[at:at + n], hi[at:at + n], weight[at:at + n] = rows(k)[up], part.indices[up], \
+            part.data[up]
+        diag[firsts[k]:firsts[k + 1]] = part.diagonal(k=firsts[k])
+        parts[k] = upper[k] = None  # used up
+        at += n
+    return tuple(jnp.asarray(x) for x in (lo, hi, weight, diag))
+
+
 class GalerkinSums(eqx.Module):
     """Pᵀ W P summed, before the coarse graph is made of it (:func:`galerkin_sums`): the
-    hash table's keys ``lo, hi`` (S,) (−1: empty) and summed couplings ``weight`` (S,);
+    coarse pairs' keys ``lo < hi`` (S,) (``lo`` −1: an unused slot) and summed couplings
+    ``weight`` (S,), in the hash table's slots or the sparse product's entries;
     per aggregate (n_coarse,) ``diag`` (the internal coupling), ``volume``, ``features``
     (n_coarse, F) and the dropped couplings carried up, ``below``; ``n_real`` the real
     aggregates."""
@@ -466,21 +540,37 @@ class GalerkinSums(eqx.Module):
 
 
 def galerkin_sums(graph: Graph, P: Interpolation, n_coarse: int, chunk: int = 1 << 21,
-                  table: int | None = None) -> GalerkinSums:
-    """Every term ``w_ij P_iK P_jL`` of the plain couplings' Pᵀ W P (each undirected edge
-    once) summed per coarse pair, and the aggregates' volumes ``V_K = Σ_i P_iK V_i`` and
-    features ``Q_K = Σ_i P_iK V_i Q_i / V_K`` (host function; the first half of
-    :func:`galerkin`, the only one that needs the fine graph and P — the caller can free
-    them before :func:`coarse_graph`).
+                  table: int | None = None, method: str = "auto",
+                  P_host: sparse.csr_array | None = None) -> GalerkinSums:
+    """Every term ``w_ij P_iK P_jL`` of the plain couplings' Pᵀ W P summed per coarse pair,
+    and the aggregates' volumes ``V_K = Σ_i P_iK V_i`` and features ``Q_K = Σ_i P_iK V_i
+    Q_i / V_K`` (host function; the first half of :func:`galerkin`, the only one that needs
+    the fine graph and P — the caller can free them before :func:`coarse_graph`).
 
-    *(No sort: the terms are coalesced in a hash table filled in parallel rounds, as XLA's
-    CPU sort is ~10× slower.)* The terms are summed ``chunk`` at a time into one table, so
-    memory follows the number of distinct coarse pairs, not of terms; ``table``: its
-    initial number of slots (by default about twice the fine pairs), doubled until every
-    pair fits.
+    ``method`` (:data:`GALERKIN_METHODS`): ``"table"`` — jitted, on any device: each
+    undirected edge's terms, ``chunk`` at a time, coalesced in one hash table filled in
+    parallel rounds (memory follows the distinct coarse pairs, not the terms; ``table``:
+    its initial number of slots, by default about twice the fine pairs, doubled until every
+    pair fits) *(no sort: XLA's CPU sort is ~10× slower)*; ``"scipy"`` — on the host,
+    scipy's sparse products ``Pᵀ (W P)`` in blocks of rows on threads (``P_host``: P as
+    :func:`interpolation_matrix` makes it, if the caller has it); ``"auto"`` — scipy when
+    the graph lives on a CPU, where XLA's scatters run on one core: levels 1–4 of a
+    20 × 480 × 640 video summed in 13 s instead of 39 s on 2 cores (README). Both give the
+    same pairs, their sums the same to rounding (another order).
     """
+    if method not in GALERKIN_METHODS:
+        raise InputError(f"Galerkin `method` must be one of {GALERKIN_METHODS}; got "
+                         f"{method!r}.")
+    if method == "auto":
+        on_cpu = all(d.platform == "cpu" for d in graph.src.devices())
+        method = "scipy" if on_cpu else "table"
+    vol, feats, below = _coarse_nodes(graph, P, n_coarse)
+    if method == "scipy":
+        P_host = interpolation_matrix(P, n_coarse) if P_host is None else P_host
+        lo, hi, weight, diag = _scipy_pairs(graph, P_host, n_coarse)
+        return GalerkinSums(lo, hi, weight, diag, vol, feats, below, P.n_coarse)
     n_terms, approx, n_fine = count_terms(graph, P)
-    if float(approx) > 2**31 - 2 * chunk:  # term positions are int32
+    if float(approx) > _INDEXED - 2 * chunk:  # term positions are int32
         raise InputError(f"an SWA level has {float(approx):.3g} coupling terms, more than "
                          "this implementation indexes (2³¹): segment in shorter time windows "
                          "(`window`) or at a smaller `scale`.")
@@ -491,7 +581,6 @@ def galerkin_sums(graph: Graph, P: Interpolation, n_coarse: int, chunk: int = 1 
     # table at most about half full keeps probing short. One too small is doubled.
     size = bucket(min(n_terms, 2 * n_fine) + n_coarse, 1 << 12, fine=True) \
         if table is None else table
-    vol, feats, below = _coarse_nodes(graph, P, n_coarse)
     while True:
         (lo, hi, weight, diag), placed = _galerkin_table(graph, P, n_coarse, n_chunks, chunk,
                                                          size)
@@ -519,7 +608,8 @@ def coarse_graph(sums: GalerkinSums, alpha_intensity: float = 20.0, drop: float 
 
 def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: float = 20.0,
              drop: float = 0.0, alpha_std: float = 0.0, chunk: int = 1 << 21,
-             table: int | None = None) -> tuple[Graph, Float[Array, " Nc"]]:
+             table: int | None = None, method: str = "auto"
+             ) -> tuple[Graph, Float[Array, " Nc"]]:
     """The coarse graph (padded to ``n_coarse`` nodes) and each aggregate's cut:
     :func:`galerkin_sums` then :func:`coarse_graph`.
 
@@ -535,10 +625,10 @@ def galerkin(graph: Graph, P: Interpolation, n_coarse: int, alpha_intensity: flo
     are summed per aggregate into ``dropped`` and carried up (``Pᵀ dropped``); ``cut``
     counts them, so Γ does not fall to 0 for an aggregate whose weak couplings were dropped
     *(ours: they would be cut, or internal to a coarser aggregate; we count them as cut)*.
-    ``chunk``, ``table``: as :func:`galerkin_sums`.
+    ``chunk``, ``table``, ``method``: as :func:`galerkin_sums`.
     """
-    return coarse_graph(galerkin_sums(graph, P, n_coarse, chunk, table), alpha_intensity,
-                        drop, alpha_std)
+    return coarse_graph(galerkin_sums(graph, P, n_coarse, chunk, table, method),
+                        alpha_intensity, drop, alpha_std)
 
 
 def bucket(n: int, least: int = 8, fine: bool = False) -> int:

@@ -16,7 +16,6 @@ each row's strongest entry is kept. Level 0's labels are the voxels themselves.
 from __future__ import annotations
 
 import ctypes
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -27,16 +26,19 @@ from scipy import ndimage, sparse
 
 from octojax.errors import InputError
 from octojax.segment.coarsen import (
+    GALERKIN_METHODS,
     Interpolation,
     bucket,
     coarse_graph,
     galerkin_sums,
     interpolation,
+    interpolation_matrix,
     saliency,
     seed_counts,
     select_seeds,
 )
 from octojax.segment.graph import Graph, voxel_graph
+from octojax.segment.host import host_threads, in_blocks, stacked
 
 _FINE_NODES = 1 << 20
 """Levels of more aggregates than this pad their node count in fine buckets (≤ 25 %), the
@@ -56,7 +58,10 @@ class SWAParams:
     help, README); sparsify : drop weak interpolation weights; drop : drop coarse couplings
     weaker than this share of the strongest at both their ends; min_shrink : stop when a
     level keeps more than this share of the nodes; max_levels : at most this many levels
-    above the voxels."""
+    above the voxels; galerkin : how Pᵀ W P is summed — ``"scipy"`` (scipy's sparse
+    products on the host, threaded), ``"table"`` (a jitted hash table, any device) or
+    ``"auto"`` (scipy when the graph lives on a CPU: 3–6× faster there; the table
+    elsewhere), the same to rounding (:func:`~octojax.segment.coarsen.galerkin_sums`)."""
 
     alpha: float = 10.0
     beta: float = 0.2
@@ -67,6 +72,12 @@ class SWAParams:
     drop: float = 0.05
     min_shrink: float = 0.9
     max_levels: int = 30
+    galerkin: str = "auto"
+
+    def __post_init__(self):
+        if self.galerkin not in GALERKIN_METHODS:
+            raise InputError(f"SWA `galerkin` must be one of {GALERKIN_METHODS}; got "
+                             f"{self.galerkin!r}.")
 
 
 @dataclass
@@ -125,11 +136,11 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         if not keep_graphs:  # the re-weighted couplings chose the seeds and P: not needed now
             g = eqx.tree_at(lambda t: t.weight, g, jnp.zeros((0,), g.weight.dtype))
         n_coarse = bucket(nc, 1 << 10, fine=nc > _FINE_NODES)
-        sums = galerkin_sums(g, P, n_coarse)
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
-        # to the host as a sparse matrix of its nonzero entries, and P and the fine graph
-        # are freed before the coarse graph is made
-        host_P = _on_host(P, n_coarse)
+        # to the host as a sparse matrix of its nonzero entries (the scipy Galerkin product
+        # uses it too), and P and the fine graph are freed before the coarse graph is made
+        host_P = interpolation_matrix(P, n_coarse)
+        sums = galerkin_sums(g, P, n_coarse, method=params.galerkin, P_host=host_P)
         checks = {"interpolation": P, "coarsened": g} if keep_graphs else {}
         P = g = None
         _release_freed_memory()
@@ -161,17 +172,6 @@ except (AttributeError, OSError):  # not glibc
     _MALLOC_TRIM = None
 
 
-def _on_host(P: Interpolation, n_coarse: int) -> sparse.csr_array:
-    """P's padded rows as a host CSR matrix (N, n_coarse) of their nonzero entries (32-bit
-    indices: the products of the labels run faster)."""
-    cols, vals = np.asarray(P.cols), np.asarray(P.vals)
-    nz = vals > 0
-    indptr = np.concatenate([[0], np.cumsum(np.sum(nz, axis=1))])
-    index = np.int32 if max(indptr[-1], n_coarse) < 2**31 else np.int64
-    return sparse.csr_array((vals[nz], cols[nz].astype(index), indptr.astype(index)),
-                            shape=(len(cols), n_coarse))
-
-
 SHARPEN = 0.15
 """d1, the memberships' sharpening between levels (ALGORITHMS.md §3.1)."""
 
@@ -199,22 +199,6 @@ def _strongest(M: sparse.csr_array) -> np.ndarray:
     top = np.maximum.reduceat(M.data, M.indptr[:-1])
     return np.minimum.reduceat(np.where(M.data == np.repeat(top, counts), M.indices,
                                         M.shape[1]), M.indptr[:-1]).astype(np.int32)
-
-
-_BLOCK = 1_000_000
-"""Rows from which the labels' products run in blocks on threads (each at most this long)."""
-
-
-def _in_blocks(f, M: sparse.csr_array, pool: ThreadPoolExecutor, threads: int) -> list:
-    """``[f(M[a:b]), …]`` over runs of M's rows, on ``pool``: one run below :data:`_BLOCK`
-    rows, else at least one per thread and at most ``_BLOCK`` rows each (the temporaries
-    are a run's)."""
-    n = M.shape[0]
-    blocks = max(threads, -(-n // _BLOCK)) if n >= _BLOCK and threads > 1 else 1
-    if blocks == 1:
-        return [f(M)]
-    cuts = np.linspace(0, n, blocks + 1).astype(np.int64)
-    return list(pool.map(lambda a, b: f(M[a:b]), cuts[:-1], cuts[1:]))
 
 
 def _scattered(M: sparse.csr_array, rows: np.ndarray, n: int) -> sparse.csr_array:
@@ -252,19 +236,13 @@ def _top_down(pyramid: Pyramid, level: int, sub, d1: float,
         Ps, reach = sub[0][:level], sub[1]
     M = None  # level r + 1's memberships (None: level s's own, the identity)
     for r in range(level - 1, 0, -1):
-        parts = _in_blocks(lambda B, M=M: _sharpened(B if M is None else B @ M, d1), Ps[r],
+        parts = in_blocks(lambda B, M=M: _sharpened(B if M is None else B @ M, d1), Ps[r],
                            pool, threads)
-        M = parts[0] if len(parts) == 1 else sparse.vstack(parts, format="csr")
+        M = stacked(parts)
         if reach is not None:
             M = _scattered(M, reach[r], pyramid.levels[r].P.shape[0])
-    return np.concatenate(_in_blocks(lambda B: _strongest(B if M is None else B @ M),
+    return np.concatenate(in_blocks(lambda B: _strongest(B if M is None else B @ M),
                                      Ps[0], pool, threads))
-
-
-def _label_threads(n: int) -> int:
-    """Threads for the labels of n voxels: one per core from 100 000 voxels on (scipy and
-    numpy release the GIL)."""
-    return max(1, min(os.cpu_count() or 1, 8, n // 100_000))
 
 
 def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
@@ -273,7 +251,7 @@ def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
     voxel's top-down memberships ``P1 sharpen(P2 sharpen(… sharpen(Ps)))`` (§3.1)."""
     n = int(np.prod(pyramid.shape)) if voxels is None else np.asarray(voxels).size
     sub = None if voxels is None else _restricted(pyramid, voxels)
-    threads = _label_threads(n)
+    threads = host_threads(n)
     with ThreadPoolExecutor(threads) as pool:
         for s in range(1, pyramid.n_levels + 1):
             yield _top_down(pyramid, s, sub, d1, pool, threads)
@@ -286,7 +264,7 @@ def labels(pyramid: Pyramid, level: int, d1: float = SHARPEN) -> np.ndarray:
     T, H, W = pyramid.shape
     if level == 0:
         return np.arange(T * H * W, dtype=np.int32).reshape(T, H, W)
-    threads = _label_threads(T * H * W)
+    threads = host_threads(T * H * W)
     with ThreadPoolExecutor(threads) as pool:
         return _top_down(pyramid, level, None, d1, pool, threads).reshape(T, H, W)
 

@@ -74,13 +74,14 @@ def test_beta_rule_and_interpolation_rows(pyramid):
         assert np.all(lv.P.data > 0)
 
 
-def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
+@pytest.mark.parametrize("method", ["scipy", "table"])
+def test_galerkin_is_PtWP_and_a_laplacian(pyramid, method):
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
     P = _dense_P(lv)
     W = dense_weights(lv.coarsened, plain=True)
     exact, cut = galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes,
-                          alpha_intensity=0.0, drop=0.0)
+                          alpha_intensity=0.0, drop=0.0, method=method)
     Wc = dense_weights(exact, plain=True)
     assert np.allclose(Wc, P.T @ W @ P, atol=1e-10)
     assert np.allclose(np.asarray(cut), np.asarray(exact.degree()))
@@ -93,20 +94,40 @@ def test_galerkin_is_PtWP_and_a_laplacian(pyramid):
 
 
 @pytest.mark.parametrize("level", [0, 1])
-def test_galerkin_in_chunks_and_a_grown_table_is_the_same_product(pyramid, level):
+def test_galerkin_in_chunks_a_grown_table_and_scipy_are_the_same_product(pyramid, level):
     # many chunks of a few terms, a table of half the coarse pairs at first (too small:
-    # doubled until it fits; each size compiles once, so not smaller)
+    # doubled until it fits; each size compiles once, so not smaller); and scipy's product
     pyr, _, _ = pyramid
     lv = pyr.levels[level]
     args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
-    whole, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0)
+    whole, cut = galerkin(*args, alpha_intensity=0.0, drop=0.0, method="table")
     pairs = np.count_nonzero(np.asarray(whole.plain)) // 2
     parts, cut2 = galerkin(*args, alpha_intensity=0.0, drop=0.0, chunk=64,
-                           table=max(int(pairs) // 2, 8))
-    assert np.allclose(dense_weights(parts, plain=True), dense_weights(whole, plain=True),
-                       atol=1e-12)
-    assert np.allclose(np.asarray(cut2), np.asarray(cut), atol=1e-12)
-    assert np.allclose(np.asarray(parts.features), np.asarray(whole.features))
+                           table=max(int(pairs) // 2, 8), method="table")
+    host, cut3 = galerkin(*args, alpha_intensity=0.0, drop=0.0, method="scipy")
+    for other, other_cut in ((parts, cut2), (host, cut3)):
+        assert np.allclose(dense_weights(other, plain=True), dense_weights(whole, plain=True),
+                           atol=1e-12)
+        assert np.allclose(np.asarray(other_cut), np.asarray(cut), atol=1e-12)
+        assert np.allclose(np.asarray(other.features), np.asarray(whole.features))
+        assert np.allclose(np.asarray(other.volume), np.asarray(whole.volume))
+
+
+def test_galerkin_on_a_cpu_is_scipys(pyramid, monkeypatch):
+    from octojax.segment import coarsen
+
+    pyr, _, _ = pyramid
+    lv = pyr.levels[0]
+    called = []
+    scipy_pairs = coarsen._scipy_pairs
+    monkeypatch.setattr(coarsen, "_scipy_pairs",
+                        lambda *a: called.append(1) or scipy_pairs(*a))
+    galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes)
+    assert called
+    with pytest.raises(InputError, match="method"):
+        galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes, method="dense")
+    with pytest.raises(InputError, match="galerkin"):
+        SWAParams(galerkin="dense")
 
 
 def test_rounds_in_stages_give_the_same_bits(monkeypatch):
@@ -123,7 +144,7 @@ def test_rounds_in_stages_give_the_same_bits(monkeypatch):
     n, m = coarsen.seed_counts(g, seeds)
     P = coarsen.interpolation(g, seeds, m)
     args = (g, P, coarsen.bucket(n, 1 << 10))
-    whole, cut = galerkin(*args, chunk=256)
+    whole, cut = galerkin(*args, chunk=256, method="table")
     monkeypatch.setattr(coarsen, "_STAGED", 16)
     # new functions: JAX keeps its traces per function, so a new jit of the old would not
     # trace again
@@ -135,7 +156,7 @@ def test_rounds_in_stages_give_the_same_bits(monkeypatch):
     monkeypatch.setattr(coarsen, "_galerkin_table",
                         jax.jit(table, static_argnames=("n_coarse", "chunk", "size")))
     assert np.array_equal(np.asarray(jax.jit(lambda g: seeds_fn(g))(g)), np.asarray(seeds))
-    staged, cut2 = galerkin(*args, chunk=256)
+    staged, cut2 = galerkin(*args, chunk=256, method="table")
     for a, b in ((staged.plain, whole.plain), (staged.src, whole.src), (cut2, cut),
                  (staged.internal, whole.internal)):
         assert np.array_equal(np.asarray(a), np.asarray(b))
@@ -183,14 +204,15 @@ def test_coarse_couplings_are_reweighted_by_each_feature(pyramid):
     assert np.ptp(std[np.asarray(g.valid)]) > 0
 
 
-def test_a_level_too_large_to_index_names_window_and_scale(pyramid, monkeypatch):
+@pytest.mark.parametrize("method", ["scipy", "table"])
+def test_a_level_too_large_to_index_names_window_and_scale(pyramid, monkeypatch, method):
     from octojax.segment import coarsen
 
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
-    monkeypatch.setattr(coarsen, "count_terms", lambda g, P: (0, 3.0e9, 0))
+    monkeypatch.setattr(coarsen, "_INDEXED", 16)  # as if int32 indexed 16 entries
     with pytest.raises(InputError, match="window.*scale"):
-        galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes)
+        galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes, method=method)
 
 
 def test_saliency_matches_the_finest_graph(pyramid):
@@ -338,10 +360,11 @@ def test_labels_in_row_blocks_are_the_same(pyramid, monkeypatch):
     from concurrent.futures import ThreadPoolExecutor
 
     import octojax.segment.pyramid as swa
+    from octojax.segment import host
 
     pyr, _, _ = pyramid
     whole = [labels(pyr, s).reshape(-1) for s in range(1, pyr.n_levels + 1)]
-    monkeypatch.setattr(swa, "_BLOCK", 100)  # every level's P has ≥ 960 rows
+    monkeypatch.setattr(host, "BLOCK", 100)  # every level's P has ≥ 960 rows
     with ThreadPoolExecutor(2) as pool:
         for s, lab in enumerate(whole, 1):
             for threads in (2, 3):
