@@ -6,6 +6,7 @@ Run from the repository root::
     python experiments/bench_segment.py accuracy [--frames 20] [--scale 0.5] [--seed 0]
     python experiments/bench_segment.py cost [--sizes 20x240x320 20x480x640 100x480x640]
     python experiments/bench_segment.py worm [--frames 500] [--window 20]
+    python experiments/bench_segment.py galerkin [--sizes 20x480x640]
 
 ``accuracy``: synthetic scenes (reach movement, 2 views × F frames × 640×480, each
 difficulty) and the first F frames of ../shared/data/worm_wormtracer (truth: the hand-made
@@ -36,6 +37,11 @@ allocator kept from the first).
 Up to ``--window`` frames (default 20, :class:`SegmentationParams`' own) make one window;
 longer videos are segmented in windows of that many frames overlapping by 4, as
 :func:`segment_video` does by default, so memory stays that of one window.
+
+``galerkin``: the Galerkin sums Pᵀ W P of levels 1–4 of that scene's pyramid (the first
+size), by the jitted hash table (the path for other devices) and by scipy's sparse products
+(the CPU's, threaded in blocks of rows), and, as a user would write it, ``P.T @ (W @ P)``
+on one thread; warm seconds on the same graph and P, and their largest relative difference.
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ import time
 from pathlib import Path
 
 import cv2
+import jax
 import numpy as np
 from scipy import ndimage
 
@@ -203,25 +210,95 @@ def cost(args):
               flush=True)
 
 
+def galerkin(args):
+    """Levels 1–4 of the cost scene's pyramid (view 0, scale 1, first size): the Galerkin sums
+    by the jitted hash table and by scipy's sparse products (ours, threaded; and one thread,
+    as a user would write it, ``P.T @ (W @ P)`` on W and P already on the host), each warm
+    (run twice, the second timed), on the same graph and P; their largest difference."""
+    from scipy import sparse
+
+    from octojax.segment import coarsen
+    from octojax.segment.graph import voxel_graph
+    from octojax.segment.pyramid import _FINE_NODES
+
+    T, H, W = (int(v) for v in args.sizes[0].split("x"))
+    sc = make_scene("reach", "medium", frames=T, size=(W, H), seed=0)
+    p = SWAParams()
+    g = voxel_graph(sc.videos[0], p.alpha)
+    del sc
+    print(f"\nGalerkin sums Pᵀ W P, {T}×{H}×{W} (medium scene, view 0), warm seconds")
+    print("level | fine nodes | aggregates | coarse pairs | table (jitted) | scipy, threaded "
+          "(ours) | scipy, one thread | largest relative difference")
+    n = g.n_nodes
+    for s in range(1, 5):
+        seeds = coarsen.select_seeds(g, p.beta)
+        nc, capacity = coarsen.seed_counts(g, seeds)
+        if nc <= 1 or nc > p.min_shrink * n:
+            break
+        P = coarsen.interpolation(g, seeds, coarsen.bucket(capacity, 8, fine=True))
+        n_coarse = coarsen.bucket(nc, 1 << 10, fine=nc > _FINE_NODES)
+        P_host = coarsen.interpolation_matrix(P, n_coarse)
+        secs, sums = {}, {}
+        for method in ("table", "scipy"):
+            for _ in range(2):
+                t0 = time.perf_counter()
+                sums[method] = jax.block_until_ready(
+                    coarsen.galerkin_sums(g, P, n_coarse, method=method, P_host=P_host))
+                secs[method] = time.perf_counter() - t0
+        N = g.n_nodes
+        src, dst, w = (np.asarray(x) for x in (g.src, g.dst, g.plain))
+        Wm = sparse.csr_array((np.r_[w, np.asarray(g.internal)],
+                               (np.r_[src, np.arange(N)], np.r_[dst, np.arange(N)])),
+                              shape=(N, N))
+        t0 = time.perf_counter()
+        C = P_host.T @ (Wm @ P_host)
+        one = time.perf_counter() - t0
+        del Wm, C
+        pairs = [_pairs(sums[m], n_coarse) for m in ("table", "scipy")]
+        if not np.array_equal(pairs[0][0], pairs[1][0]):
+            sys.exit(f"level {s}: the table's and scipy's coarse pairs differ")
+        a, b = pairs[0][1], pairs[1][1]
+        da, db = np.asarray(sums["table"].diag)[:nc], np.asarray(sums["scipy"].diag)[:nc]
+        diff = max(np.max(np.abs(a - b) / a), np.max(np.abs(da - db) / np.maximum(da, 1e-30)))
+        print(f"{s} | {n:,} | {nc:,} | {len(a):,} | {secs['table']:.2f} | {secs['scipy']:.2f} "
+              f"| {one:.2f} | {diff:.1e}", flush=True)
+        g, _ = coarsen.coarse_graph(sums["scipy"], p.alpha_intensity, p.drop)
+        n = nc
+
+
+def _pairs(sums, n_coarse):
+    """The coarse pairs of Galerkin sums as sorted keys and their summed couplings."""
+    lo, hi, w = (np.asarray(x) for x in (sums.lo, sums.hi, sums.weight))
+    used = lo >= 0
+    key = lo[used].astype(np.int64) * n_coarse + hi[used]
+    order = np.argsort(key)
+    return key[order], w[used][order]
+
+
 def main():
     if len(sys.argv) == 4 and sys.argv[1] == "_cost_one":
         _cost_one(*(int(v) for v in sys.argv[2].split("x")), int(sys.argv[3]))
         return
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["accuracy", "cost", "worm"])
+    ap.add_argument("what", choices=["accuracy", "cost", "worm", "galerkin"])
     ap.add_argument("--frames", type=int, default=None,
                     help="frames per clip (default: accuracy 20, worm 500)")
     ap.add_argument("--scale", type=float, default=0.5)
     ap.add_argument("--methods", nargs="+", choices=list(METHODS), default=None,
                     help="accuracy: only these methods (default: all)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--sizes", nargs="+", default=["20x240x320", "20x480x640", "100x480x640"])
+    ap.add_argument("--sizes", nargs="+", default=None,
+                    help="cost: the volumes (default 20x240x320 20x480x640 100x480x640); "
+                         "galerkin: the first (default 20x480x640)")
     ap.add_argument("--window", type=int, default=20,
                     help="cost and worm: frames per window (default 20)")
     args = ap.parse_args()
     if args.frames is None:
         args.frames = 500 if args.what == "worm" else 20
-    {"accuracy": accuracy, "cost": cost, "worm": worm}[args.what](args)
+    if args.sizes is None:
+        args.sizes = (["20x480x640"] if args.what == "galerkin" else
+                      ["20x240x320", "20x480x640", "100x480x640"])
+    {"accuracy": accuracy, "cost": cost, "worm": worm, "galerkin": galerkin}[args.what](args)
 
 
 if __name__ == "__main__":

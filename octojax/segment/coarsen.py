@@ -1,6 +1,10 @@
 """One SWA coarsening step (paper §3.1; Sharon, Brandt & Basri 2000): seeds by the β rule,
 interpolation weights P, Galerkin coarse couplings Pᵀ W P, volumes, features, re-weighting.
 
+The Galerkin product is summed on a CPU by scipy's sparse products on the host (threaded),
+elsewhere by a jitted hash table (:func:`galerkin_sums`): XLA's scatters, which the table is
+made of, run on one core of a CPU.
+
 Seed selection is parallel *(ours: classical SWA scans greedily)*: in rounds, every node not
 yet satisfied (``Σ_{j∈C} w_ij < β Σ_j w_ij``) whose priority — its coupling to the other
 unsatisfied nodes, plus a small deterministic tie-break — beats every unsatisfied neighbour's
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import functools
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import equinox as eqx
 import jax
@@ -476,51 +481,6 @@ def _coupling_entries(graph: Graph):
             jnp.concatenate([graph.plain, graph.internal]))
 
 
-def _scipy_pairs(graph: Graph, P_host: sparse.csr_array, n_coarse: int):
-    """Host: Pᵀ W P by scipy's sparse products, ``W P`` then ``Pᵀ (W P)`` (Gustavson's row
-    by row: a dense accumulator per row, no hashing), each in blocks of rows on threads.
-    Returns the entries K < L, in order, as ``lo, hi, weight`` padded to a bucketed length
-    (``lo`` −1 past them: one compilation for similar levels), and the diagonal
-    (n_coarse,), on the device. Each array is freed as soon as it is used up (level 1 of a
-    20 × 480 × 640 video holds ~50 M entries of each product)."""
-    N = graph.n_nodes
-    r, c, v = (np.asarray(x) for x in _coupling_entries(graph))  # views of the device's
-    W = sparse.coo_array((v, (r, c)), shape=(N, N)).tocsr()  # padding's zeros summed
-    del r, c, v
-    threads = host_threads(N)
-    with ThreadPoolExecutor(threads) as pool:
-        parts = in_blocks(lambda rows: rows @ P_host, W, pool, threads)
-        del W
-        WP = stacked(parts)
-        del parts
-        parts = in_blocks(lambda rows, B=WP: rows @ B, P_host.T.tocsr(), pool, threads)
-    del WP
-    firsts = np.cumsum([0] + [part.shape[0] for part in parts])  # each block's first row
-
-    def rows(k):
-        return np.repeat(np.arange(firsts[k], firsts[k + 1], dtype=np.int32),
-                         np.diff(parts[k].indptr))
-
-    upper = [rows(k) < part.indices for k, part in enumerate(parts)]
-    n_pairs = sum(int(np.count_nonzero(u)) for u in upper)
-    if n_pairs >= _INDEXED:
-        raise InputError(f"an SWA level has {n_pairs} coarse couplings, more than this "
-                         "implementation indexes (2³¹): segment in shorter time windows "
-                         "(`window`) or at a smaller `scale`.")
-    size = bucket(n_pairs, 1 << 12, fine=True)
-    lo, hi = np.full(size, -1, np.int32), np.zeros(size, np.int32)
-    weight, diag = np.zeros(size, parts[0].dtype), np.zeros(n_coarse, parts[0].dtype)
-    at = 0
-    for k, part in enumerate(parts):
-        up, n = upper[k], int(np.count_nonzero(upper[k]))
-        lo[at:at + n], hi[at:at + n], weight[at:at + n] = rows(k)[up], part.indices[up], \
-            part.data[up]
-        diag[firsts[k]:firsts[k + 1]] = part.diagonal(k=firsts[k])
-        parts[k] = upper[k] = None  # used up
-        at += n
-    return tuple(jnp.asarray(x) for x in (lo, hi, weight, diag))
-
-
 class GalerkinSums(eqx.Module):
     """Pᵀ W P summed, before the coarse graph is made of it (:func:`galerkin_sums`): the
     coarse pairs' keys ``lo < hi`` (S,) (``lo`` −1: an unused slot) and summed couplings
@@ -539,6 +499,92 @@ class GalerkinSums(eqx.Module):
     n_real: Int[Array, ""]
 
 
+@dataclass
+class HostOperands:
+    """What scipy's Galerkin product needs, on the host and detached from the device's fine
+    graph and P (which the caller can then free): ``W`` (N, N) CSR, the plain couplings and
+    the internal ones on the diagonal; ``P`` (N, n_coarse) CSR; ``nodes``, the aggregates'
+    (volume, features, below) from :func:`_coarse_nodes`; ``n_real`` the real aggregates.
+    :func:`scipy_sums` consumes W and P (sets them to None) to free them as it goes."""
+
+    W: sparse.csr_array | None
+    P: sparse.csr_array | None
+    nodes: tuple
+    n_real: Array
+
+
+def host_operands(graph: Graph, P: Interpolation, n_coarse: int,
+                  P_host: sparse.csr_array | None = None) -> HostOperands:
+    """Host: the :class:`HostOperands` of one level (``P_host``: P as
+    :func:`interpolation_matrix` makes it, if the caller has it)."""
+    N = graph.n_nodes
+    nodes = jax.block_until_ready(_coarse_nodes(graph, P, n_coarse))  # before W: apart
+    P_host = interpolation_matrix(P, n_coarse) if P_host is None else P_host
+    r, c, v = (np.asarray(x) for x in _coupling_entries(graph))  # views of the device's
+    W = sparse.coo_array((v, (r, c)), shape=(N, N)).tocsr()  # padding's zeros summed
+    return HostOperands(W, P_host, nodes, P.n_coarse)
+
+
+def scipy_sums(ops: HostOperands) -> GalerkinSums:
+    """Host: :class:`GalerkinSums` by scipy's sparse products, ``W P`` then ``Pᵀ (W P)``
+    (Gustavson's row by row: a dense accumulator per row, no hashing), each in blocks of
+    rows on threads, summed in float64 and rounded once to W's dtype *(so float32 sums do
+    not depend on the order they are added in: the pyramid's choices turn on ulps —
+    README)*. The pairs K < L come in order (``lo`` −1 past them, padded to a bucketed
+    length: one compilation for similar levels). Each array is freed as soon as it is used
+    up (level 1 of a 20 × 480 × 640 video holds ~50 M entries of each product)."""
+    W, P64, ops.W, ops.P = ops.W, ops.P.astype(np.float64, copy=False), None, None
+    dtype, n_coarse = W.dtype, P64.shape[1]
+    threads = host_threads(W.shape[0])
+    with ThreadPoolExecutor(threads) as pool:
+        # W's blocks are widened to float64 one at a time
+        parts = in_blocks(lambda rows, B=P64: rows.astype(np.float64, copy=False) @ B, W,
+                          pool, threads)
+        del W
+        WP = stacked(parts)
+        PT = P64.T.tocsr()
+        del P64
+        parts = in_blocks(lambda rows, B=WP: rows @ B, PT, pool, threads)
+    del WP, PT
+    firsts = np.cumsum([0] + [part.shape[0] for part in parts])  # each block's first row
+
+    def rows(k):
+        return np.repeat(np.arange(firsts[k], firsts[k + 1], dtype=np.int32),
+                         np.diff(parts[k].indptr))
+
+    upper = [rows(k) < part.indices for k, part in enumerate(parts)]
+    n_pairs = sum(int(np.count_nonzero(u)) for u in upper)
+    if n_pairs >= _INDEXED:
+        raise InputError(f"an SWA level has {n_pairs} coarse couplings, more than this "
+                         "implementation indexes (2³¹): segment in shorter time windows "
+                         "(`window`) or at a smaller `scale`.")
+    size = bucket(n_pairs, 1 << 12, fine=True)
+    lo, hi = np.full(size, -1, np.int32), np.zeros(size, np.int32)
+    weight, diag = np.zeros(size, dtype), np.zeros(n_coarse, dtype)
+    at = 0
+    for k, part in enumerate(parts):
+        up, n = upper[k], int(np.count_nonzero(upper[k]))
+        lo[at:at + n], hi[at:at + n], weight[at:at + n] = rows(k)[up], part.indices[up], \
+            part.data[up]
+        diag[firsts[k]:firsts[k + 1]] = part.diagonal(k=firsts[k])
+        parts[k] = upper[k] = None  # used up
+        at += n
+    lo, hi, weight, diag = (jnp.asarray(x) for x in (lo, hi, weight, diag))
+    return GalerkinSums(lo, hi, weight, diag, *ops.nodes, ops.n_real)
+
+
+def galerkin_method(method: str, graph: Graph) -> str:
+    """``"scipy"`` or ``"table"``: how :func:`galerkin_sums` sums a level's product for
+    ``method`` (:data:`GALERKIN_METHODS`; ``"auto"``: scipy when the graph lives on a
+    CPU)."""
+    if method not in GALERKIN_METHODS:
+        raise InputError(f"Galerkin `method` must be one of {GALERKIN_METHODS}; got "
+                         f"{method!r}.")
+    if method == "auto":
+        return "scipy" if all(d.platform == "cpu" for d in graph.src.devices()) else "table"
+    return method
+
+
 def galerkin_sums(graph: Graph, P: Interpolation, n_coarse: int, chunk: int = 1 << 21,
                   table: int | None = None, method: str = "auto",
                   P_host: sparse.csr_array | None = None) -> GalerkinSums:
@@ -552,23 +598,15 @@ def galerkin_sums(graph: Graph, P: Interpolation, n_coarse: int, chunk: int = 1 
     parallel rounds (memory follows the distinct coarse pairs, not the terms; ``table``:
     its initial number of slots, by default about twice the fine pairs, doubled until every
     pair fits) *(no sort: XLA's CPU sort is ~10× slower)*; ``"scipy"`` — on the host,
-    scipy's sparse products ``Pᵀ (W P)`` in blocks of rows on threads (``P_host``: P as
+    :func:`scipy_sums` of :func:`host_operands` (``P_host``: P as
     :func:`interpolation_matrix` makes it, if the caller has it); ``"auto"`` — scipy when
     the graph lives on a CPU, where XLA's scatters run on one core: levels 1–4 of a
     20 × 480 × 640 video summed in 13 s instead of 39 s on 2 cores (README). Both give the
     same pairs, their sums the same to rounding (another order).
     """
-    if method not in GALERKIN_METHODS:
-        raise InputError(f"Galerkin `method` must be one of {GALERKIN_METHODS}; got "
-                         f"{method!r}.")
-    if method == "auto":
-        on_cpu = all(d.platform == "cpu" for d in graph.src.devices())
-        method = "scipy" if on_cpu else "table"
+    if galerkin_method(method, graph) == "scipy":
+        return scipy_sums(host_operands(graph, P, n_coarse, P_host))
     vol, feats, below = _coarse_nodes(graph, P, n_coarse)
-    if method == "scipy":
-        P_host = interpolation_matrix(P, n_coarse) if P_host is None else P_host
-        lo, hi, weight, diag = _scipy_pairs(graph, P_host, n_coarse)
-        return GalerkinSums(lo, hi, weight, diag, vol, feats, below, P.n_coarse)
     n_terms, approx, n_fine = count_terms(graph, P)
     if float(approx) > _INDEXED - 2 * chunk:  # term positions are int32
         raise InputError(f"an SWA level has {float(approx):.3g} coupling terms, more than "

@@ -33,6 +33,23 @@ def in_blocks(f, M: sparse.csr_array, pool: ThreadPoolExecutor, threads: int) ->
 
 
 def stacked(parts: list) -> sparse.csr_array:
-    """Row blocks (CSR, as :func:`in_blocks` returns them) stacked into one matrix."""
-    return parts[0] if len(parts) == 1 else sparse.vstack(parts, format="csr")
+    """Row blocks (CSR, as :func:`in_blocks` returns them) stacked into one matrix; the
+    list is emptied, each block freed once copied (the blocks and the whole are not held
+    together)."""
+    if len(parts) == 1:
+        return parts.pop()
+    nnz = sum(part.nnz for part in parts)
+    n, width = sum(part.shape[0] for part in parts), parts[0].shape[1]
+    index = np.int32 if max(nnz, width) < 2**31 else np.int64
+    indptr, indices = np.zeros(n + 1, index), np.empty(nnz, index)
+    data = np.empty(nnz, np.result_type(*(part.dtype for part in parts)))
+    row = at = 0
+    while parts:
+        part = parts.pop(0)
+        rows, k = part.shape[0], part.nnz
+        indptr[row + 1:row + rows + 1] = part.indptr[1:] + at
+        indices[at:at + k], data[at:at + k] = part.indices, part.data
+        row, at = row + rows, at + k
+        del part
+    return sparse.csr_array((data, indices, indptr), shape=(n, width))
 

@@ -30,10 +30,13 @@ from octojax.segment.coarsen import (
     Interpolation,
     bucket,
     coarse_graph,
+    galerkin_method,
     galerkin_sums,
+    host_operands,
     interpolation,
     interpolation_matrix,
     saliency,
+    scipy_sums,
     seed_counts,
     select_seeds,
 )
@@ -43,9 +46,9 @@ from octojax.segment.host import host_threads, in_blocks, stacked
 _FINE_NODES = 1 << 20
 """Levels of more aggregates than this pad their node count in fine buckets (≤ 25 %), the
 others to a power of two (small levels of different videos then share their shapes, and
-compile once). The Galerkin table's size follows the padded count, so a finer padding can
-give a level a smaller table, whose sums run in another order (the same to rounding): every
-level of a 20 × 480 × 640 video kept its table size, and its pyramid, to the bit."""
+compile once). The Galerkin table's size (``galerkin = "table"``) follows the padded
+count, so a finer padding can give a level a smaller table, whose sums run in another
+order (the same to rounding); scipy's product does not depend on it."""
 
 
 @dataclass(frozen=True)
@@ -137,12 +140,20 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
             g = eqx.tree_at(lambda t: t.weight, g, jnp.zeros((0,), g.weight.dtype))
         n_coarse = bucket(nc, 1 << 10, fine=nc > _FINE_NODES)
         # the padded rows are not kept (their memory bounds the next level's peak): P goes
-        # to the host as a sparse matrix of its nonzero entries (the scipy Galerkin product
+        # to the host as a sparse matrix of its nonzero entries (scipy's Galerkin product
         # uses it too), and P and the fine graph are freed before the coarse graph is made
+        # — before scipy's product, whose operands are on the host
         host_P = interpolation_matrix(P, n_coarse)
-        sums = galerkin_sums(g, P, n_coarse, method=params.galerkin, P_host=host_P)
         checks = {"interpolation": P, "coarsened": g} if keep_graphs else {}
-        P = g = None
+        if galerkin_method(params.galerkin, g) == "scipy":
+            ops = host_operands(g, P, n_coarse, host_P)
+            P = g = None
+            _release_freed_memory()
+            sums = scipy_sums(ops)
+            del ops
+        else:
+            sums = galerkin_sums(g, P, n_coarse, method="table")
+            P = g = None
         _release_freed_memory()
         coarse, cut = coarse_graph(sums, params.alpha_intensity, params.drop,
                                    params.alpha_std if s >= params.std_from else 0.0)

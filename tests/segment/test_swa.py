@@ -113,15 +113,31 @@ def test_galerkin_in_chunks_a_grown_table_and_scipy_are_the_same_product(pyramid
         assert np.allclose(np.asarray(other.volume), np.asarray(whole.volume))
 
 
+def test_scipys_galerkin_in_row_blocks_gives_the_same_bits(pyramid, monkeypatch):
+    # each row of a sparse product is summed alone, so the blocks (and threads) do not
+    # change a bit of the coarse graph
+    from octojax.segment import coarsen, host
+
+    pyr, _, _ = pyramid
+    lv = pyr.levels[0]
+    args = (lv.coarsened, lv.interpolation, lv.graph.n_nodes)
+    whole, cut = galerkin(*args, method="scipy")
+    monkeypatch.setattr(host, "BLOCK", 100)
+    monkeypatch.setattr(coarsen, "host_threads", lambda n: 3)
+    blocks, cut2 = galerkin(*args, method="scipy")
+    for a, b in ((blocks.plain, whole.plain), (blocks.src, whole.src), (cut2, cut),
+                 (blocks.internal, whole.internal), (blocks.weight, whole.weight)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_galerkin_on_a_cpu_is_scipys(pyramid, monkeypatch):
     from octojax.segment import coarsen
 
     pyr, _, _ = pyramid
     lv = pyr.levels[0]
     called = []
-    scipy_pairs = coarsen._scipy_pairs
-    monkeypatch.setattr(coarsen, "_scipy_pairs",
-                        lambda *a: called.append(1) or scipy_pairs(*a))
+    scipy_sums = coarsen.scipy_sums
+    monkeypatch.setattr(coarsen, "scipy_sums", lambda *a: called.append(1) or scipy_sums(*a))
     galerkin(lv.coarsened, lv.interpolation, lv.graph.n_nodes)
     assert called
     with pytest.raises(InputError, match="method"):
