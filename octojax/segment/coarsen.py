@@ -518,7 +518,8 @@ def host_operands(graph: Graph, P: Interpolation, n_coarse: int,
     """Host: the :class:`HostOperands` of one level (``P_host``: P as
     :func:`interpolation_matrix` makes it, if the caller has it)."""
     N = graph.n_nodes
-    nodes = jax.block_until_ready(_coarse_nodes(graph, P, n_coarse))  # before W: apart
+    # the aggregates first, so that their (N·m)-sized products and W are not held together
+    nodes = jax.block_until_ready(_coarse_nodes(graph, P, n_coarse))
     P_host = interpolation_matrix(P, n_coarse) if P_host is None else P_host
     r, c, v = (np.asarray(x) for x in _coupling_entries(graph))  # views of the device's
     W = sparse.coo_array((v, (r, c)), shape=(N, N)).tocsr()  # padding's zeros summed
@@ -601,7 +602,7 @@ def galerkin_sums(graph: Graph, P: Interpolation, n_coarse: int, chunk: int = 1 
     :func:`scipy_sums` of :func:`host_operands` (``P_host``: P as
     :func:`interpolation_matrix` makes it, if the caller has it); ``"auto"`` — scipy when
     the graph lives on a CPU, where XLA's scatters run on one core: levels 1–4 of a
-    20 × 480 × 640 video summed in 13 s instead of 39 s on 2 cores (README). Both give the
+    20 × 480 × 640 video summed in 15 s instead of 36 s on 2 cores (README). Both give the
     same pairs, their sums the same to rounding (another order).
     """
     if galerkin_method(method, graph) == "scipy":

@@ -63,7 +63,7 @@ class SWAParams:
     level keeps more than this share of the nodes; max_levels : at most this many levels
     above the voxels; galerkin : how Pᵀ W P is summed — ``"scipy"`` (scipy's sparse
     products on the host, threaded), ``"table"`` (a jitted hash table, any device) or
-    ``"auto"`` (scipy when the graph lives on a CPU: 3–6× faster there; the table
+    ``"auto"`` (scipy when the graph lives on a CPU: 2–3× faster there; the table
     elsewhere), the same to rounding (:func:`~octojax.segment.coarsen.galerkin_sums`)."""
 
     alpha: float = 10.0
@@ -248,12 +248,12 @@ def _top_down(pyramid: Pyramid, level: int, sub, d1: float,
     M = None  # level r + 1's memberships (None: level s's own, the identity)
     for r in range(level - 1, 0, -1):
         parts = in_blocks(lambda B, M=M: _sharpened(B if M is None else B @ M, d1), Ps[r],
-                           pool, threads)
+                          pool, threads)
         M = stacked(parts)
         if reach is not None:
             M = _scattered(M, reach[r], pyramid.levels[r].P.shape[0])
     return np.concatenate(in_blocks(lambda B: _strongest(B if M is None else B @ M),
-                                     Ps[0], pool, threads))
+                                    Ps[0], pool, threads))
 
 
 def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
