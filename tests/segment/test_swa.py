@@ -130,6 +130,26 @@ def test_scipys_galerkin_in_row_blocks_gives_the_same_bits(pyramid, monkeypatch)
         assert np.array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_scipys_float32_galerkin_is_the_exact_product_rounded_once():
+    # summed in float64, a float32 graph's coarse couplings are the exact Pᵀ W P rounded
+    # to float32 once: no summation order shows in them
+    from octojax.segment import coarsen
+
+    g = voxel_graph(np.random.default_rng(3).uniform(size=(3, 12, 12)).astype(np.float32))
+    seeds = coarsen.select_seeds(g)
+    n, m = coarsen.seed_counts(g, seeds)
+    P = coarsen.interpolation(g, seeds, m)
+    assert P.vals.dtype == np.float32
+    n_coarse = coarsen.bucket(n, 1 << 10)
+    Pd = np.zeros((g.n_nodes, n_coarse))
+    np.add.at(Pd, (np.repeat(np.arange(g.n_nodes), m), np.asarray(P.cols).reshape(-1)),
+              np.asarray(P.vals, np.float64).reshape(-1))
+    exact = (Pd.T @ dense_weights(g, plain=True) @ Pd).astype(np.float32)
+    coarse, _ = galerkin(g, P, n_coarse, alpha_intensity=0.0, drop=0.0, method="scipy")
+    got = dense_weights(coarse, plain=True).astype(np.float32)
+    assert np.array_equal(got, exact)
+
+
 def test_galerkin_on_a_cpu_is_scipys(pyramid, monkeypatch):
     from octojax.segment import coarsen
 
