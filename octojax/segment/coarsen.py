@@ -582,7 +582,8 @@ def galerkin_method(method: str, graph: Graph) -> str:
         raise InputError(f"Galerkin `method` must be one of {GALERKIN_METHODS}; got "
                          f"{method!r}.")
     if method == "auto":
-        return "scipy" if all(d.platform == "cpu" for d in graph.src.devices()) else "table"
+        devices = graph.src.devices() if isinstance(graph.src, jax.Array) else ()  # numpy: host
+        return "scipy" if all(d.platform == "cpu" for d in devices) else "table"
     return method
 
 
