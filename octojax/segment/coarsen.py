@@ -472,6 +472,12 @@ def _compact(lo, hi, wr, wc, keep, dropped, diag, vol, feats, n_valid, n_pairs: 
                  valid, vol, feats, diag, jnp.concatenate([c, c]), dropped)
 
 
+def _too_large(what: str) -> InputError:
+    return InputError(f"an SWA level has {what}, more than this implementation indexes "
+                      "(2³¹): segment in shorter time windows (`window`) or at a smaller "
+                      "`scale`.")
+
+
 @jax.jit
 def _coupling_entries(graph: Graph):
     """W as (row, column, coupling) entries (E + N,): every directed edge's plain coupling
@@ -553,18 +559,17 @@ def scipy_sums(ops: HostOperands) -> GalerkinSums:
         return np.repeat(np.arange(firsts[k], firsts[k + 1], dtype=np.int32),
                          np.diff(parts[k].indptr))
 
+    # (each block's rows are made again below rather than kept: an int32 per entry)
     upper = [rows(k) < part.indices for k, part in enumerate(parts)]
-    n_pairs = sum(int(np.count_nonzero(u)) for u in upper)
-    if n_pairs >= _INDEXED:
-        raise InputError(f"an SWA level has {n_pairs} coarse couplings, more than this "
-                         "implementation indexes (2³¹): segment in shorter time windows "
-                         "(`window`) or at a smaller `scale`.")
-    size = bucket(n_pairs, 1 << 12, fine=True)
+    counts = [int(np.count_nonzero(up)) for up in upper]
+    if sum(counts) >= _INDEXED:
+        raise _too_large(f"{sum(counts)} coarse couplings")
+    size = bucket(sum(counts), 1 << 12, fine=True)
     lo, hi = np.full(size, -1, np.int32), np.zeros(size, np.int32)
     weight, diag = np.zeros(size, dtype), np.zeros(n_coarse, dtype)
     at = 0
     for k, part in enumerate(parts):
-        up, n = upper[k], int(np.count_nonzero(upper[k]))
+        up, n = upper[k], counts[k]
         lo[at:at + n], hi[at:at + n], weight[at:at + n] = rows(k)[up], part.indices[up], \
             part.data[up]
         diag[firsts[k]:firsts[k + 1]] = part.diagonal(k=firsts[k])
@@ -611,9 +616,7 @@ def galerkin_sums(graph: Graph, P: Interpolation, n_coarse: int, chunk: int = 1 
     vol, feats, below = _coarse_nodes(graph, P, n_coarse)
     n_terms, approx, n_fine = count_terms(graph, P)
     if float(approx) > _INDEXED - 2 * chunk:  # term positions are int32
-        raise InputError(f"an SWA level has {float(approx):.3g} coupling terms, more than "
-                         "this implementation indexes (2³¹): segment in shorter time windows "
-                         "(`window`) or at a smaller `scale`.")
+        raise _too_large(f"{float(approx):.3g} coupling terms")
     n_terms, n_fine = int(n_terms), int(n_fine)
     chunk = min(bucket(n_terms, 1 << 12), chunk)
     n_chunks = -(-max(n_terms, 1) // chunk)
