@@ -171,28 +171,40 @@ def _carried(lab: np.ndarray, previous: np.ndarray) -> set[int]:
     return set(np.nonzero(share >= 0.5)[0].tolist())
 
 
-def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray
+def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray, share: float = 0.8
                   ) -> tuple[int, set[int], np.ndarray]:
-    """A window without clicks: the coarsest level whose carried segments match the
-    neighbour's silhouette over the shared frames nearly as well (IoU ≥ 0.8 × the best) as
-    any level's — fine levels match the shared frames closely but barely reach the new ones.
-    The levels are compared on the shared frames' labels alone (a quarter of a default
-    window's voxels); only the chosen level is labelled throughout. Returns the level, the
+    """A window without clicks: of the levels whose carried segments continue the
+    neighbour's silhouette — IoU with it over the shared frames at least ``share`` × the
+    best level's, and a volume ratio r (the segments' volume / the silhouette's mean area in
+    the shared frames × the window's frames) within [share, 1/share] (waived when no level's
+    is) — the one whose segments are most salient (lowest volume-weighted mean Γ), as
+    :func:`~octojax.segment.auto_level` chooses for clicks. Fine levels match the shared
+    frames closely but barely reach the new ones (r < 1, Γ high: pieces); coarse ones reach
+    them and may take in background (r > 1) *(ours; the volume test assumes the body's
+    area changes little within a window. It replaced "the coarsest level within 0.8 × the
+    best IoU", which let a fifth of the worm's area leak into a curl's enclosed background
+    and carried the leak on for 100 frames — README)*. The levels are compared on the shared
+    frames' labels alone (a quarter of a default window's voxels) and the aggregates'
+    volumes and Γ; only the chosen level is labelled throughout. Returns the level, the
     segment ids and the level's labels."""
     T, H, W = pyr.shape
     shared = (np.flatnonzero(known)[:, None] * (H * W) + np.arange(H * W)).ravel()
     prev = previous[known].ravel()
-    found = []  # those that can still be chosen: IoU ≥ 0.8 × the best so far
+    expected = prev.sum() / known.sum() * T
+    found = []  # (IoU, r, Γ, level, ids)
     for s, lab in enumerate(level_labels(pyr, shared), 1):
         ids = _carried(lab, prev)
-        if ids:
-            sil = np.isin(lab, sorted(ids))
+        lv, k = pyr.levels[s - 1], sorted(ids)
+        volume = lv.volume[k].sum()
+        if volume > 0:
+            sil = np.isin(lab, k)
             iou = (sil & prev).sum() / max((sil | prev).sum(), 1)
-            found.append((iou, s, ids))
-            best = max(f[0] for f in found)
-            found = [f for f in found if f[0] >= 0.8 * best]
+            found.append((iou, volume / expected, lv.gamma[k] @ lv.volume[k] / volume, s, ids))
     if not found:
         raise InputError("a window without clicks has no segment inside the neighbouring "
                          "window's silhouette; add a click in it, or use longer windows.")
-    _, s, ids = max(found, key=lambda f: f[1])
+    best = max(f[0] for f in found)
+    found = [f for f in found if f[0] >= share * best]
+    kept = [f for f in found if share <= f[1] <= 1 / share] or found
+    _, _, _, s, ids = min(kept, key=lambda f: f[2])
     return s, ids, labels(pyr, s)

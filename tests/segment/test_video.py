@@ -48,3 +48,49 @@ def test_mistakes():
         segment_video(vol, [[40, 10, 0]])
     with pytest.raises(InputError, match="overlap"):
         SegmentationParams(window=4, overlap=4)
+
+
+def _nested_pyramid(shape, labellings, gammas):
+    """A Pyramid whose levels hold the given voxel labellings (each (T, H, W) int, every
+    segment a union of the previous level's) and saliencies (one Γ per level, for all its
+    segments), P one-hot from level to level."""
+    from scipy import sparse
+
+    from octojax.segment.pyramid import Level, Pyramid
+
+    pyr, below = Pyramid(shape), np.arange(int(np.prod(shape)))
+    for lab, gamma in zip(labellings, gammas, strict=True):
+        lab = np.asarray(lab).ravel()
+        parent = np.zeros(below.max() + 1, int)
+        parent[below] = lab  # nested: each node of the level below has one parent
+        n = lab.max() + 1
+        P = sparse.csr_array((np.ones(len(parent)), (np.arange(len(parent)), parent)),
+                             shape=(len(parent), n))
+        pyr.levels.append(Level(P, n, np.full(n, gamma),
+                                np.bincount(lab, minlength=n).astype(float)))
+        below = lab
+    return pyr
+
+
+def test_a_window_without_clicks_continues_at_the_level_that_neither_shrinks_nor_leaks():
+    from octojax.segment.video import _best_carried
+
+    T, H, W = 4, 1, 12
+    t, _, x = np.meshgrid(np.arange(T), np.arange(H), np.arange(W), indexing="ij")
+    body = (x >= 2) & (x < 8)  # 6 voxels in every frame
+    voxel = np.arange(T * H * W).reshape(T, H, W)
+    # level 1: the body of the shared frames (0, 1) and of the new ones (2, 3) apart: it
+    # matches the neighbour exactly but does not reach the new frames (volume ratio 0.5)
+    fine = np.where(body, np.where(t < 2, -2, -1), voxel) + 2
+    fine = np.unique(fine, return_inverse=True)[1].reshape(T, H, W)
+    # level 2: the body of all frames; level 3, the most salient: the body and the
+    # background beside it — one column in the shared frames (12 of 14 voxels inside: IoU
+    # 0.86, within 0.8 of level 1's 1.0) and three in the new ones (volume ratio 1.33)
+    beside = (x == 8) | ((x > 8) & (x < 11) & (t >= 2))
+    whole = np.where(body, 0, np.where(beside, 1, np.where(x < 2, 2, 3)))
+    leaky = np.where(body | beside, 0, 1)
+    pyr = _nested_pyramid((T, H, W), [fine, whole, leaky], gammas=[0.9, 0.5, 0.1])
+    known = np.array([True, True, False, False])
+    level, ids, lab = _best_carried(pyr, body, known)
+    assert level == 2 and ids == {0}
+    assert np.array_equal(lab == 0, body)
