@@ -4,6 +4,8 @@ The method needs, per video, clicks inside the arm (they pick the SWA segments) 
 and a distal polygon (where the base and where the tip move). This module proposes both from the
 video and the silhouettes alone, so that the common case is one look and "save":
 
+- :func:`background` — what the change is measured against (pass it to the next three to
+  compute it once per video);
 - :func:`composite` — several frames in one image over a plain background (the paper's Fig. 8),
   to check or draw the polygons on;
 - :func:`motion_masks` — where each frame differs from the background;
@@ -77,6 +79,18 @@ def _sample(T: int, n: int) -> np.ndarray:
 def _background(video) -> np.ndarray:
     """Per-pixel temporal median (H, W) float32 over up to 64 evenly sampled frames."""
     return np.median(video[_sample(len(video), _BACKGROUND_FRAMES)], axis=0).astype(np.float32)
+
+
+def _given_background(background, video) -> np.ndarray:
+    """The caller's background (from :func:`background`) checked against the video, or the
+    video's own when None."""
+    if background is None:
+        return _background(video)
+    background = np.asarray(background, np.float32)
+    if background.shape != video.shape[1:]:
+        raise InputError(f"`background` must have the frames' shape {video.shape[1:]}; got "
+                         f"{background.shape} (make it with background(video)).")
+    return background
 
 
 def _in_noise_units(change):
@@ -158,7 +172,14 @@ def _masks(video, background, frames, threshold: float):
 
 
 # ----------------------------------------------------------------------------- public API
-def composite(video, n_frames: int = 8) -> np.ndarray:
+def background(video) -> np.ndarray:
+    """The background (H, W) float32 of a (T, H, W) video in [0, 1]: the per-pixel temporal
+    median over up to 64 evenly spaced frames. :func:`composite`, :func:`motion_masks` and
+    :func:`propose_clicks` each compute it when not given it."""
+    return _background(_check_video(video))
+
+
+def composite(video, n_frames: int = 8, background: np.ndarray | None = None) -> np.ndarray:
     """One image showing the arm at several moments over a plain background (paper, Fig. 8).
 
     video : (T, H, W) float in [0, 1]. n_frames : frames shown, evenly spaced over the video
@@ -166,12 +187,13 @@ def composite(video, n_frames: int = 8) -> np.ndarray:
     (temporal median, see the module docstring), and within 4 px of where a shown frame moved
     (:func:`motion_masks`), the value of the shown frame that changed most there (in noise
     units: the arm shows whether it is darker or brighter than the background; the 4 px take
-    in a thin tip of low contrast that the masks miss).
+    in a thin tip of low contrast that the masks miss). background : :func:`background` of
+    the video, if already made.
     """
     video = _check_video(video)
     if int(n_frames) < 1:
         raise InputError(f"`n_frames` must be ≥ 1; got {n_frames}.")
-    background = _background(video)
+    background = _given_background(background, video)
     out = background.copy()
     best = np.zeros_like(background)
     H, W = background.shape
@@ -185,15 +207,16 @@ def composite(video, n_frames: int = 8) -> np.ndarray:
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
-def motion_masks(video, threshold: float = _THRESHOLD,
-                 frames: tuple[int, int] | None = None) -> np.ndarray:
+def motion_masks(video, threshold: float = _THRESHOLD, frames: tuple[int, int] | None = None,
+                 background: np.ndarray | None = None) -> np.ndarray:
     """Where each frame differs from the background: (T, H, W) bool, or (stop − start, H, W)
     for the frames [start, stop) of ``frames`` (the background is still the whole video's).
 
     video : (T, H, W) float in [0, 1]. threshold : the weak hysteresis threshold in noise σ
     (the change of a frame, module docstring); a pixel is kept when its change exceeds it and it
     is connected to a pixel whose change exceeds twice it. Clean-up: a 3 × 3 closing, and
-    components smaller than max(12, 10⁻⁴ H W) pixels are dropped.
+    components smaller than max(12, 10⁻⁴ H W) pixels are dropped. background :
+    :func:`background` of the video, if already made.
 
     Limitation: the background is a median, so a part of the arm that never moves is missed
     (it is background), and where the arm lies in more than about half the frames, the median
@@ -205,15 +228,18 @@ def motion_masks(video, threshold: float = _THRESHOLD,
     start, stop = _frame_range(frames, len(video))
     if not threshold > 0:
         raise InputError(f"`threshold` must be > 0 (noise σ); got {threshold}.")
-    return _masks(video, _background(video), range(start, stop), threshold)[0]
+    return _masks(video, _given_background(background, video), range(start, stop),
+                  threshold)[0]
 
 
-def propose_clicks(video, frames: tuple[int, int] | None = None, n: int = 3) -> np.ndarray:
+def propose_clicks(video, frames: tuple[int, int] | None = None, n: int = 3,
+                   background: np.ndarray | None = None) -> np.ndarray:
     """Points surely inside the arm, to pick the SWA segments (user action 1, paper §3.1).
 
     video : (T, H, W) float in [0, 1]. frames : (start, stop), the frames [start, stop) to
     click in (None: all). n : the most clicks; the range is cut into n equal parts, and each
-    part gives at most one click, at its frame and pixel of best score.
+    part gives at most one click, at its frame and pixel of best score. background :
+    :func:`background` of the video, if already made.
 
     The score of a pixel p is d² times the least of ``max(1 − 2 ν, 0)`` over the disk of radius
     d around p, where
@@ -240,7 +266,7 @@ def propose_clicks(video, frames: tuple[int, int] | None = None, n: int = 3) -> 
     start, stop = _frame_range(frames, T)
     if int(n) < 1:
         raise InputError(f"`n` (the most clicks) must be ≥ 1; got {n}.")
-    background = _background(video)
+    background = _given_background(background, video)
     # ν from up to 64 frames of the whole video; candidates: up to 8 frames of each part.
     chunks = [c[_sample(len(c), _CANDIDATE_FRAMES)]
               for c in np.array_split(np.arange(start, stop), min(int(n), stop - start))]

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from octojax.errors import InputError
-from octojax.proposals import composite, motion_masks, propose_clicks, propose_polygons
+from octojax.proposals import (
+    background,
+    composite,
+    motion_masks,
+    propose_clicks,
+    propose_polygons,
+)
 from octojax.synth import make_scene
 
 FRAMES = 16
@@ -124,6 +130,22 @@ def test_motion_masks_of_some_frames_are_those_of_the_whole_video(scenes):
     """``frames``: only those frames' masks, against the whole video's background."""
     video = scenes["reach"].videos[0]
     assert np.array_equal(motion_masks(video, frames=(1, 3)), motion_masks(video)[1:3])
+
+
+def test_a_background_made_once_gives_what_each_function_makes_alone(scenes):
+    """``background=``: the annotator makes it once per video for the composite, the masks
+    and the clicks; a background of another size is refused."""
+    video = scenes["swing"].videos[1]
+    still = background(video)
+    assert still.shape == video.shape[1:] and still.dtype == np.float32
+    assert np.array_equal(composite(video, background=still), composite(video))
+    assert np.array_equal(motion_masks(video, frames=(2, 6), background=still),
+                          motion_masks(video, frames=(2, 6)))
+    assert np.array_equal(propose_clicks(video, background=still), propose_clicks(video))
+    assert motion_masks(video, frames=(0, 1)).any()
+    assert not motion_masks(video, frames=(0, 1), background=video[0]).any()  # it is used
+    with pytest.raises(InputError, match="background"):
+        motion_masks(video, background=still[:-1])
 
 
 # ----------------------------------------------------------------------------- clicks

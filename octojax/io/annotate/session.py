@@ -238,12 +238,13 @@ class AnnotationSession:
                                  "[segmentation] scale.")
             if progress is not None:
                 progress(f"{view.name}: SWA pyramid", 1, 1)
-        from octojax.proposals import composite
+        from octojax.proposals import background, composite
 
-        view.composite = _png((np.clip(composite(view.video), 0, 1) * 255 + 0.5)
-                              .astype(np.uint8))
+        still = background(view.video)  # the composite's and the proposals'
+        view.composite = _png((np.clip(composite(view.video, background=still), 0, 1) * 255
+                               + 0.5).astype(np.uint8))
         try:
-            view.proposal, view.proposal_note = self._propose(view)
+            view.proposal, view.proposal_note = self._propose(view, still)
         except InputError as err:  # no proposal: the user annotates from scratch
             view.proposal = ViewState(1 if view.pyramid is not None else None, np.zeros((0, 3)),
                                       np.zeros((0, 2)), np.zeros((0, 2)))
@@ -270,8 +271,9 @@ class AnnotationSession:
                                auto=saved.level == "auto" and level is not None)
         view.note = "from the config's saved annotation"
 
-    def _propose(self, view: View) -> tuple[ViewState, str]:
-        """The automatic proposal of a view: clicks where the video moves, the level whose
+    def _propose(self, view: View, still: np.ndarray) -> tuple[ViewState, str]:
+        """The automatic proposal of a view (``still``: the video's background,
+        :func:`octojax.proposals.background`): clicks where the video moves, the level whose
         segments best cover the moving region, polygons around the silhouettes' ends."""
         from octojax.proposals import motion_masks, propose_clicks, propose_polygons
         from octojax.segment import propose_level
@@ -282,8 +284,9 @@ class AnnotationSession:
             prox, dist = propose_polygons(view.masks)
             return (ViewState(None, np.zeros((0, 3)), prox, dist),
                     "polygons proposed around the ends of the given silhouettes")
-        moving = motion_masks(view.video, frames=(a, b))  # the pyramid's window only
-        clicks = propose_clicks(view.video, view.clickable) + [0.0, 0.0, view.start]
+        moving = motion_masks(view.video, frames=(a, b), background=still)  # the window only
+        clicks = propose_clicks(view.video, view.clickable, background=still) \
+            + [0.0, 0.0, view.start]
         small_motion = np.stack([cv2.resize(m.astype(np.uint8), view.small.shape[:0:-1],
                                             interpolation=cv2.INTER_NEAREST)
                                  for m in moving]).astype(bool)
