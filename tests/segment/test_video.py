@@ -94,3 +94,19 @@ def test_a_window_without_clicks_continues_at_the_level_that_neither_shrinks_nor
     level, ids, lab = _best_carried(pyr, body, known)
     assert level == 2 and ids == {0}
     assert np.array_equal(lab == 0, body)
+
+
+@pytest.mark.parametrize("gammas, chosen", [([0.9, 0.5, 0.2], 3), ([0.9, 0.2, 0.5], 2)])
+def test_of_the_levels_that_continue_the_silhouette_the_most_salient_is_taken(gammas, chosen):
+    from octojax.segment.video import _best_carried
+
+    T, H, W = 4, 1, 12
+    _, _, x = np.meshgrid(np.arange(T), np.arange(H), np.arange(W), indexing="ij")
+    body = (x >= 2) & (x < 8)
+    voxel = np.arange(T * H * W).reshape(T, H, W)
+    fine = np.unique(np.where(body, -1, voxel) + 1, return_inverse=True)[1].reshape(T, H, W)
+    whole = np.where(body, 0, np.where(x < 2, 1, 2))  # the background in two
+    merged = np.where(body, 0, 1)  # in one: the body's segment is level 2's
+    pyr = _nested_pyramid((T, H, W), [fine, whole, merged], gammas)
+    level, ids, _ = _best_carried(pyr, body, np.array([True, True, False, False]))
+    assert (level, ids) == (chosen, {0})
