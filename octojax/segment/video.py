@@ -171,13 +171,13 @@ def _carried(lab: np.ndarray, previous: np.ndarray) -> set[int]:
     return set(np.nonzero(share >= 0.5)[0].tolist())
 
 
-def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray, share: float = 0.8
-                  ) -> tuple[int, set[int], np.ndarray]:
+def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray,
+                  tolerance: float = 0.8) -> tuple[int, set[int], np.ndarray]:
     """A window without clicks: of the levels whose carried segments continue the
-    neighbour's silhouette — IoU with it over the shared frames at least ``share`` × the
+    neighbour's silhouette — IoU with it over the shared frames at least ``tolerance`` × the
     best level's, and a volume ratio r (the segments' volume / the silhouette's mean area in
-    the shared frames × the window's frames) within [share, 1/share] (waived when no level's
-    is) — the one whose segments are most salient (lowest volume-weighted mean Γ), as
+    the shared frames × the window's frames) within [tolerance, 1/tolerance] (waived when no
+    level's is) — the one whose segments are most salient (lowest volume-weighted mean Γ), as
     :func:`~octojax.segment.auto_level` chooses for clicks. Fine levels match the shared
     frames closely but barely reach the new ones (r < 1, Γ high: pieces); coarse ones reach
     them and may take in background (r > 1) *(ours; the volume test assumes the body's
@@ -204,7 +204,7 @@ def _best_carried(pyr: Pyramid, previous: np.ndarray, known: np.ndarray, share: 
         raise InputError("a window without clicks has no segment inside the neighbouring "
                          "window's silhouette; add a click in it, or use longer windows.")
     best = max(f[0] for f in found)
-    found = [f for f in found if f[0] >= share * best]
-    kept = [f for f in found if share <= f[1] <= 1 / share] or found
+    found = [f for f in found if f[0] >= tolerance * best]
+    kept = [f for f in found if tolerance <= f[1] <= 1 / tolerance] or found
     _, _, _, s, ids = min(kept, key=lambda f: f[2])
     return s, ids, labels(pyr, s)
