@@ -50,6 +50,9 @@ def _check_video(video) -> np.ndarray:
     video = video.astype(np.float32, copy=False)
     if not np.isfinite(video).all():
         raise InputError("`video` holds NaN or inf; give intensities in [0, 1].")
+    if video.min() < 0:
+        raise InputError(f"`video` must hold intensities in [0, 1]; its least is "
+                         f"{video.min():.4g} (rescale or clip it).")
     return video
 
 
@@ -90,6 +93,9 @@ def _given_background(background, video) -> np.ndarray:
     if background.shape != video.shape[1:]:
         raise InputError(f"`background` must have the frames' shape {video.shape[1:]}; got "
                          f"{background.shape} (make it with background(video)).")
+    if not np.isfinite(background).all() or background.min() < 0:
+        raise InputError("`background` must hold finite intensities ≥ 0 (make it with "
+                         "background(video)).")
     return background
 
 
@@ -338,8 +344,8 @@ def propose_polygons(silhouettes, margin: float = 8.0) -> tuple[np.ndarray, np.n
     the image and not overlapping. Raises InputError when no frame has a usable silhouette.
     """
     silhouettes = _check_silhouettes(silhouettes)
-    if not margin >= 0:
-        raise InputError(f"`margin` must be ≥ 0 px; got {margin}.")
+    if not 0 <= margin < np.inf:
+        raise InputError(f"`margin` must be a finite number of px ≥ 0; got {margin}.")
     T, H, W = silhouettes.shape
     found = [_ends(s) for s in silhouettes]
     ok = [f for f in range(T) if found[f] is not None]

@@ -124,6 +124,8 @@ def test_motion_masks_bad_input():
         motion_masks(np.zeros((3, 8, 8)), threshold=0.0)
     with pytest.raises(InputError, match="frames"):
         motion_masks(np.zeros((3, 8, 8)), frames=(2, 4))
+    with pytest.raises(InputError, match=r"\[0, 1\]"):  # a log-ratio of negatives is NaN
+        motion_masks(np.full((3, 8, 8), -0.2))
 
 
 def test_motion_masks_of_some_frames_are_those_of_the_whole_video(scenes):
@@ -146,6 +148,9 @@ def test_a_background_made_once_gives_what_each_function_makes_alone(scenes):
     assert not motion_masks(video, frames=(0, 1), background=video[0]).any()  # it is used
     with pytest.raises(InputError, match="background"):
         motion_masks(video, background=still[:-1])
+    with pytest.raises(InputError, match="finite"):  # one NaN would empty every mask
+        motion_masks(video, background=np.where(np.arange(still.size).reshape(still.shape)
+                                                == 0, np.nan, still))
 
 
 # ----------------------------------------------------------------------------- clicks
@@ -239,8 +244,9 @@ def test_polygons_reject_empty_silhouettes_and_bad_input():
         propose_polygons(np.zeros((40, 50), bool))
     masks = np.zeros((3, 40, 50), bool)
     masks[:, 10:14, 5:45] = True
-    with pytest.raises(InputError, match="margin"):
-        propose_polygons(masks, margin=-1.0)
+    for margin in (-1.0, np.inf, np.nan):
+        with pytest.raises(InputError, match="margin"):
+            propose_polygons(masks, margin=margin)
 
 
 def test_polygons_of_a_blob_cannot_be_told_apart():

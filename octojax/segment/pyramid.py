@@ -43,6 +43,7 @@ from octojax.segment.coarsen import (
 from octojax.segment.graph import Graph, voxel_graph
 from octojax.segment.host import host_threads, in_blocks, stacked
 
+_RANGE_SLACK = 1e-6  # intensities this far outside [0, 1] pass (float rounding)
 _FINE_NODES = 1 << 20
 """Levels of more aggregates than this pad their node count in fine buckets (≤ 25 %), the
 others to a power of two (small levels of different videos then share their shapes, and
@@ -121,9 +122,7 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
                   progress=None) -> Pyramid:
     """The SWA pyramid of a (T, H, W) volume of intensities in [0, 1]."""
     params = SWAParams() if params is None else params
-    volume = jnp.asarray(volume)
-    if volume.ndim != 3:
-        raise InputError(f"`volume` must have shape (T, H, W); got {volume.shape}.")
+    volume = jnp.asarray(check_intensities(volume, "volume"))
     g = voxel_graph(volume, params.alpha)
     n = g.n_nodes
     pyr = Pyramid(tuple(volume.shape), volume=np.asarray(volume))
@@ -166,6 +165,27 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         # ``g`` is now the only reference to the level's graph (the next level frees it)
         g, n, coarse, cut = coarse, nc, None, None
     return pyr
+
+
+def check_intensities(volume, name: str) -> np.ndarray:
+    """``volume`` as a (T, H, W) float array of finite intensities in [0, 1], or an
+    InputError naming ``name``."""
+    volume = np.asarray(volume)
+    if volume.ndim != 3 or min(volume.shape) < 1:
+        raise InputError(f"`{name}` must have shape (T, H, W) with T, H, W ≥ 1; got "
+                         f"{volume.shape}.")
+    if not np.issubdtype(volume.dtype, np.floating):
+        raise InputError(f"`{name}` must hold float intensities in [0, 1]; got dtype "
+                         f"{volume.dtype} (for 8-bit frames, give {name} / 255).")
+    lo, hi = float(np.min(volume)), float(np.max(volume))
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise InputError(f"`{name}` holds NaN or inf; give intensities in [0, 1] (frames "
+                         "that could not be read must be left out or filled).")
+    if lo < -_RANGE_SLACK or hi > 1 + _RANGE_SLACK:
+        raise InputError(f"`{name}` must hold intensities in [0, 1]; its values span "
+                         f"[{lo:.4g}, {hi:.4g}] (rescale, e.g. (v − min) / (max − min), or "
+                         "clip).")
+    return volume
 
 
 def _release_freed_memory() -> None:
@@ -363,13 +383,7 @@ def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Seg
 def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
     """The union of the segments at ``level`` that contain the clicks (K, 3) = (x, y, frame):
     a (T, H, W) bool array (the user's first action, §3.1)."""
-    T, H, W = pyramid.shape
-    clicks = np.asarray(clicks, float).reshape(-1, 3)
-    if len(clicks) == 0:
-        raise InputError("`clicks` is empty; click at least one point inside the arm.")
-    xi, yi, fi = np.round(clicks).astype(int).T
-    if np.any((xi < 0) | (xi >= W) | (yi < 0) | (yi >= H) | (fi < 0) | (fi >= T)):
-        raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {clicks.tolist()}.")
+    clicked_voxels(pyramid.shape, clicks)
     lab = labels(pyramid, level)
     return np.isin(lab, clicked_segments(lab, clicks))
 
@@ -377,8 +391,32 @@ def silhouettes(pyramid: Pyramid, level: int, clicks) -> np.ndarray:
 def clicked_segments(lab: np.ndarray, clicks) -> np.ndarray:
     """The ids (sorted, unique) of the segments of labels ``lab`` (T, H, W) under the clicks
     (K, 3) = (x, y, frame), each rounded to its voxel."""
-    xi, yi, fi = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int).T
+    xi, yi, fi = clicked_voxels(lab.shape, clicks).T
     return np.unique(lab[fi, yi, xi])
+
+
+def click_array(clicks) -> np.ndarray:
+    """Clicks as a (K, 3) float array of (x, y, frame) rows, K ≥ 1, all finite."""
+    c = np.asarray(clicks, float)
+    if c.size == 0:
+        raise InputError("`clicks` is empty; click at least one point inside the arm.")
+    if c.ndim > 2 or c.shape[-1] != 3:
+        raise InputError(f"`clicks` must be (x, y, frame) rows, shape (K, 3); got {c.shape}.")
+    c = c.reshape(-1, 3)
+    if not np.isfinite(c).all():
+        raise InputError(f"a click is NaN or infinite: {c.tolist()}.")
+    return c
+
+
+def clicked_voxels(shape: tuple[int, int, int], clicks) -> np.ndarray:
+    """The voxels (K, 3) int (x, y, frame) of clicks, each rounded to the nearest, checked to
+    lie inside a volume of ``shape`` (T, H, W)."""
+    c = click_array(clicks)
+    T, H, W = shape
+    voxels = np.round(c).astype(int)
+    if np.any((voxels < 0) | (voxels >= [W, H, T])):
+        raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {c.tolist()}.")
+    return voxels
 
 
 def auto_level(pyramid: Pyramid, clicks, max_share: float = 0.5) -> int:
@@ -393,7 +431,9 @@ def auto_level(pyramid: Pyramid, clicks, max_share: float = 0.5) -> int:
     *(The raw Γ, not a scale-normalised one: Γ · V^(1/3) favoured the finest levels once
     the dropped couplings were counted.)*"""
     T, H, W = pyramid.shape
-    clicks = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int)
+    if pyramid.n_levels == 0:
+        raise InputError("the pyramid has no levels above the voxels.")
+    clicks = clicked_voxels(pyramid.shape, clicks)
     voxels = (clicks[:, 2] * H + clicks[:, 1]) * W + clicks[:, 0]
     scores = []
     for lv, ids in zip(pyramid.levels, level_labels(pyramid, voxels), strict=True):
@@ -417,14 +457,13 @@ def propose_level(pyramid: Pyramid, moving, clicks) -> int:
     if moving.shape != pyramid.shape:
         raise InputError(f"`moving` must have the pyramid's shape {pyramid.shape}; got "
                          f"{moving.shape}.")
+    if not moving.any():
+        raise InputError("`moving` is empty: nothing moves, so no level covers it; choose "
+                         "the level by eye (viz.pyramid_figure) or with auto_level.")
     if pyramid.n_levels == 0:
         raise InputError("the pyramid has no levels above the voxels.")
     T, H, W = pyramid.shape
-    c = np.round(np.asarray(clicks, float).reshape(-1, 3)).astype(int)
-    if len(c) == 0:
-        raise InputError("`clicks` is empty; give at least one point inside the arm.")
-    if np.any((c < 0) | (c >= [W, H, T])):
-        raise InputError(f"a click lies outside the {W}×{H}×{T} volume: {c.tolist()}.")
+    c = clicked_voxels(pyramid.shape, clicks)
     ids = (c[:, 2] * H + c[:, 1]) * W + c[:, 0]  # the clicked voxels
     flat = moving.ravel()
     scores = []

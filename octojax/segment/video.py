@@ -12,7 +12,7 @@ least half inside the neighbouring window's silhouette over the frames the two s
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import cv2
 import numpy as np
@@ -23,6 +23,8 @@ from octojax.segment.pyramid import (
     SWAParams,
     auto_level,
     build_pyramid,
+    check_intensities,
+    click_array,
     clicked_segments,
     labels,
     level_labels,
@@ -43,17 +45,28 @@ class SegmentationParams:
     def __post_init__(self):
         if not 0 < self.scale <= 1:
             raise InputError(f"segmentation scale must be in (0, 1]; got {self.scale}.")
-        if self.window and not 0 <= self.overlap < self.window:
-            raise InputError(f"segmentation overlap must be in [0, window = {self.window}); "
-                             f"got {self.overlap}.")
+        for name in ("window", "overlap"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise InputError(f"segmentation {name} must be a whole number of frames ≥ 0; "
+                                 f"got {value!r}.")
+        # a window without clicks continues its neighbour's silhouette over shared frames
+        if self.window and not 1 <= self.overlap < self.window:
+            raise InputError(f"segmentation overlap must be in [1, window = {self.window}) "
+                             f"frames (windows continue each other over the frames they "
+                             f"share); got {self.overlap}.")
 
 
 def segmentation_params(table: dict) -> SegmentationParams:
     """SegmentationParams from a flat table (the config's [segmentation]: scale, window,
     overlap and any SWAParams field)."""
     own = {k: v for k, v in table.items() if k in ("scale", "window", "overlap")}
-    return SegmentationParams(**own, swa=SWAParams(**{k: v for k, v in table.items()
-                                                      if k not in own}))
+    swa = {k: v for k, v in table.items() if k not in own}
+    unknown = sorted(set(swa) - {f.name for f in fields(SWAParams)})
+    if unknown:
+        raise InputError(f"unknown segmentation parameter(s) {unknown}; known: scale, window, "
+                         f"overlap, {', '.join(f.name for f in fields(SWAParams))}.")
+    return SegmentationParams(**own, swa=SWAParams(**swa))
 
 
 @dataclass
@@ -74,7 +87,9 @@ class VideoSegmentation:
 
 def windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
     """The [start, stop) frames of each pyramid over T frames (one window when ``window`` is
-    0 or at least T)."""
+    0 or at least T; else 1 ≤ overlap < window)."""
+    if window and not 1 <= overlap < window:
+        raise InputError(f"window overlap must be in [1, window = {window}); got {overlap}.")
     if not window or window >= T:
         return [(0, T)]
     step = window - overlap
@@ -109,25 +124,26 @@ def segment_video(video, clicks, level: int | str = "auto",
                   params: SegmentationParams | None = None, progress=None
                   ) -> VideoSegmentation:
     """The silhouettes of a (T, H, W) grayscale video in [0, 1] from clicks (K, 3) = (x, y,
-    frame) inside the arm, at pyramid ``level`` (an integer ≥ 1, or ``"auto"``:
+    frame) inside the arm (a click's frame is rounded to the nearest), at pyramid ``level``
+    (an integer ≥ 1, a window's top level when above it, or ``"auto"``:
     :func:`~octojax.segment.auto_level`) in the windows holding clicks; in the others, at the
     level whose segments best continue the neighbouring window's silhouette."""
     params = SegmentationParams() if params is None else params
-    video = np.asarray(video, np.float32)
-    if video.ndim != 3:
-        raise InputError(f"`video` must have shape (T, H, W); got {video.shape}.")
+    video = check_intensities(video, "video").astype(np.float32, copy=False)
     T, H, W = video.shape
-    clicks = np.asarray(clicks, float).reshape(-1, 3)
-    if len(clicks) == 0:
-        raise InputError("no clicks: click at least one point inside the arm (x, y, frame).")
+    clicks = click_array(clicks).copy()
     if np.any((clicks[:, 0] < 0) | (clicks[:, 0] > W - 1) | (clicks[:, 1] < 0)
               | (clicks[:, 1] > H - 1) | (clicks[:, 2] < 0) | (clicks[:, 2] > T - 1)):
         raise InputError(f"a click lies outside the {W}×{H} video of {T} frames: "
                          f"{clicks.tolist()}.")
+    clicks[:, 2] = np.round(clicks[:, 2])  # a click is in one frame: its window is that one's
+    if not (level == "auto" or (isinstance(level, (int, np.integer))
+                                and not isinstance(level, bool) and level >= 1)):
+        raise InputError(f"`level` must be \"auto\" or a pyramid level ≥ 1; got {level!r}.")
     small, sx, sy = downscale(video, params.scale)
     h, w = small.shape[1:]
     spans = windows(T, params.window, params.overlap)
-    first = int(np.min(np.round(clicks[:, 2])))
+    first = int(np.min(clicks[:, 2]))
     k0 = next(k for k, (a, b) in enumerate(spans) if a <= first < b)
     order = list(range(k0, len(spans))) + list(range(k0 - 1, -1, -1))
     soft = np.zeros((T, h, w), bool)  # the chosen segments, per frame, at the small size

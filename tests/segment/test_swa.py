@@ -283,6 +283,31 @@ def test_labels_and_clicked_silhouette(pyramid):
         labels(pyr, pyr.n_levels + 1)
 
 
+def test_the_level_choices_check_the_clicks(pyramid):
+    from octojax.segment import auto_level, propose_level
+
+    pyr, _, truth = pyramid
+    T, H, W = pyr.shape
+    for clicks, match in (([[W, 1, 0]], "outside"), ([[1, 1, T]], "outside"),
+                          ([[-1, 1, 0]], "outside"), (np.zeros((0, 3)), "empty"),
+                          ([[np.nan, 1, 0]], "NaN")):
+        with pytest.raises(InputError, match=match):
+            auto_level(pyr, clicks)
+        with pytest.raises(InputError, match=match):
+            propose_level(pyr, truth, clicks)
+    with pytest.raises(InputError, match="nothing moves"):
+        propose_level(pyr, np.zeros(pyr.shape, bool), [[6, 8, 0]])
+
+
+def test_the_pyramid_wants_float_intensities_in_0_1(pyramid):
+    _, vol, _ = pyramid
+    for bad, match in (((vol * 255).astype(np.uint8), "float"), (vol * 255, r"\[0, 1\]"),
+                       (np.where(np.arange(vol.size).reshape(vol.shape) == 3, np.nan, vol),
+                        "NaN")):
+        with pytest.raises(InputError, match=match):
+            build_pyramid(bad)
+
+
 def test_labels_are_the_sharpened_top_down_products_of_P(pyramid):
     """Level s's labels: the argmax of the top-down memberships P1 sharpen(P2 sharpen(…
     sharpen(Ps))) (§3.1, d1 = 0.15), computed here densely."""

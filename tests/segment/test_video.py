@@ -40,14 +40,43 @@ def test_reduced_scale_returns_full_size_silhouettes():
     assert _iou(seg.masks, truth).min() > 0.85
 
 
-def test_mistakes():
+def test_a_click_between_frames_belongs_to_the_nearest_frame_and_its_window():
+    vol, truth = _video()
+    params = SegmentationParams(scale=1.0, window=4, overlap=1)
+    # frame 3.6 is frame 4, in the second window only: the block's middle there is x = 12
+    seg = segment_video(vol, [[12, 9, 3.6]], "auto", params)
+    assert _iou(seg.masks, truth).min() > 0.9
+
+
+@pytest.mark.parametrize("clicks, level, match", [
+    (np.zeros((0, 3)), "auto", "empty"),
+    ([[40, 10, 0]], "auto", "outside"),
+    ([[np.nan, 10, 0]], "auto", "NaN"),
+    ([[8, 10], [9, 10]], "auto", r"shape \(K, 3\)"),
+    ([[8, 10, 0]], 0, "level"),
+    ([[8, 10, 0]], "max", "level"),
+    ([[8, 10, 0]], 2.5, "level"),
+])
+def test_mistakes_in_the_clicks_and_the_level(clicks, level, match):
     vol, _ = _video(T=4)
-    with pytest.raises(InputError, match="no clicks"):
-        segment_video(vol, np.zeros((0, 3)))
-    with pytest.raises(InputError, match="outside"):
-        segment_video(vol, [[40, 10, 0]])
-    with pytest.raises(InputError, match="overlap"):
-        SegmentationParams(window=4, overlap=4)
+    with pytest.raises(InputError, match=match):
+        segment_video(vol, clicks, level)
+
+
+def test_mistakes_in_the_video_and_the_windows():
+    vol, _ = _video(T=4)
+    click = [[8, 10, 0]]
+    with pytest.raises(InputError, match="float"):
+        segment_video((vol * 255).astype(np.uint8), click)
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        segment_video(vol * 255, click)
+    broken = vol.copy()
+    broken[1] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        segment_video(broken, click)
+    for window, overlap in ((4, 4), (4, 0), (2.5, 1), (-3, 0)):
+        with pytest.raises(InputError, match="window|overlap"):
+            SegmentationParams(window=window, overlap=overlap)
 
 
 def _nested_pyramid(shape, labellings, gammas):
