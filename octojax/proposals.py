@@ -350,8 +350,9 @@ def propose_polygons(silhouettes, margin: float = 8.0) -> tuple[np.ndarray, np.n
     found = [_ends(s) for s in silhouettes]
     ok = [f for f in range(T) if found[f] is not None]
     if not ok:
-        raise InputError("the silhouettes are empty in every frame: segment the arm first"
-                         " (check the clicks and the scale), or draw the polygons yourself.")
+        raise InputError("the silhouettes are empty (or under 3 px) in every frame: segment "
+                         "the arm first (check the clicks and the scale), or draw the polygons"
+                         " yourself.")
     area = np.array([found[f][2] for f in ok], float)
     length = np.array([found[f][3] for f in ok], float)
     usable = (area >= 0.5 * np.median(area)) & (area <= 2.0 * np.median(area)) \

@@ -238,8 +238,12 @@ def test_polygons_from_empty_and_noisy_silhouettes(scenes):
 
 
 def test_polygons_reject_empty_silhouettes_and_bad_input():
-    with pytest.raises(InputError, match="empty in every frame"):
+    with pytest.raises(InputError, match="empty"):
         propose_polygons(np.zeros((5, 40, 50), bool))
+    specks = np.zeros((5, 40, 50), bool)
+    specks[:, 20, 20] = True
+    with pytest.raises(InputError, match="under 3 px"):
+        propose_polygons(specks)
     with pytest.raises(InputError, match="shape"):
         propose_polygons(np.zeros((40, 50), bool))
     masks = np.zeros((3, 40, 50), bool)
