@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from octojax.errors import InputError
-from octojax.segment import SegmentationParams, segment_video
+from octojax.segment import SegmentationParams, segment_video, segmentation_params
 
 
 def _video(T=8, H=20, W=28, scale=1):
@@ -77,6 +77,9 @@ def test_mistakes_in_the_video_and_the_windows():
     for window, overlap in ((4, 4), (4, 0), (2.5, 1), (-3, 0)):
         with pytest.raises(InputError, match="window|overlap"):
             SegmentationParams(window=window, overlap=overlap)
+    with pytest.raises(InputError, match="unknown segmentation parameter.*alpah"):
+        segmentation_params({"scale": 0.5, "alpah": 10.0})
+    assert segmentation_params({"scale": 0.5, "alpha": 12.0}).swa.alpha == 12.0
 
 
 def _nested_pyramid(shape, labellings, gammas):
