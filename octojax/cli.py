@@ -347,14 +347,18 @@ def cmd_segment(args) -> int:
     from octojax.io import write_npz
     from octojax.io.config import load_config
     from octojax.io.report import write_pyramid_pictures, write_segment_tables
+    from octojax.io.results import check_output_folder
     from octojax.pipeline import load_recording, segment_views
 
     config = load_config(args.config)
+    check_output_folder(args.out)
     recording = load_recording(config)
     names, saved = recording.rig.names, []
+    frame = recording.start + np.arange(recording.videos.shape[1])
 
     def save(v, seg):  # each view's silhouettes as soon as they are made
-        saved.append(write_npz(args.out / f"masks_{names[v]}.npz", masks=seg.masks))
+        saved.append(write_npz(args.out / f"masks_{names[v]}.npz", masks=seg.masks,
+                               frame=frame))
 
     try:
         segs = segment_views(config, recording, _Progress(), done=save)
@@ -421,6 +425,17 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _camera_names(names: str | None, n_cameras: int, per: str) -> list[str] | None:
+    """``--names`` a,b,… as a list of one name per camera (None when not given)."""
+    if not names:
+        return None
+    out = [n.strip() for n in names.split(",")]
+    if len(out) != n_cameras or not all(out):
+        raise InputError(f"--names gives {len(out)} name(s) for {n_cameras} cameras (one "
+                         f"{per} each); give one name per camera, comma-separated.")
+    return out
+
+
 def _write_and_report(rig, rms_rows, args) -> int:
     from octojax.io import write_calibration
 
@@ -434,8 +449,8 @@ def cmd_calibrate_checkerboard(args) -> int:
     from octojax.geometry.checkerboard import calibrate_checkerboard
     from octojax.io.images import read_gray_images
 
+    names = _camera_names(args.names, len(args.images), "image glob")
     images = [read_gray_images(spec) for spec in args.images]
-    names = args.names.split(",") if args.names else None
     log.info("finding %dx%d boards in %s images", *args.board,
              " + ".join(str(len(i)) for i in images))
     res = calibrate_checkerboard(images, board=args.board, square_size=args.square, names=names)
@@ -473,14 +488,14 @@ def cmd_calibrate_object(args) -> int:
 
     markers = _read_markers(args.points_world, args.points_image)
     world = markers["points_world"]
+    names = _camera_names(args.names, len(markers["points_image"]), "--points-image")
     fits, rows = [], []
     for v, image in enumerate(markers["points_image"]):
         ok = np.all(np.isfinite(image), axis=1)
         fit = fit_camera(world[ok], image[ok], distortion=args.distortion)
         fits.append(fit)
-        rows.append((f"cam{v}" if not args.names else args.names.split(",")[v],
-                     f"{int(ok.sum())}/{len(ok)}", f"{float(fit.rms):.4f}"))
-    names = args.names.split(",") if args.names else None
+        rows.append((f"cam{v}" if names is None else names[v], f"{int(ok.sum())}/{len(ok)}",
+                     f"{float(fit.rms):.4f}"))
     sizes = [args.image_size] * len(fits) if args.image_size else None
     rig = Rig.from_cameras([f.camera for f in fits], names=names, image_sizes=sizes)
     return _write_and_report(rig, rows, args)

@@ -70,6 +70,11 @@ class PipelineParams:
     temporal: bool = False  # use the previous frame's 2D curve (ours; off like the paper)
     reconstruction: ReconstructionParams = field(default_factory=ReconstructionParams)
 
+    def __post_init__(self):
+        if not 0 < self.threshold < np.inf:
+            raise InputError(f"the skeletal-point threshold must be a number > 0 (κ̃ above it "
+                             f"marks skeletal points; the method's 2); got {self.threshold}.")
+
     @classmethod
     def from_config(cls, config: Config) -> PipelineParams:
         skel = dict(config.skeleton)
@@ -242,9 +247,15 @@ def load_recording(config: Config) -> Recording:
                          f"{len(config.videos)} videos; give one video per camera, in "
                          "calibration order.")
     fps = config.fps
-    for p in config.videos:
-        if fps is None:
-            fps = video_info(p)[3]
+    if fps is None:
+        known = [(p, r) for p in config.videos if (r := video_info(p)[3]) is not None and r > 0]
+        rates = [r for _, r in known]
+        if rates and max(rates) - min(rates) > 1e-3 * max(rates):
+            listing = ", ".join(f"{p}: {r:g}" for p, r in known)
+            raise InputError(f"the videos' frame rates differ ({listing} fps); give videos "
+                             "recorded at one rate, or set recording.fps if they are "
+                             "synchronised frame by frame.")
+        fps = rates[0] if rates else None
     if fps is None or not fps > 0:
         raise InputError(f"{config.source}: the videos do not say their frame rate; set "
                          "recording.fps.")
@@ -273,12 +284,14 @@ def load_silhouettes(config: Config, recording: Recording, progress: Progress | 
 
     if config.masks is not None:
         T = recording.videos.shape[1]
-        masks = np.stack([read_masks(p, (recording.start, recording.start + T))
-                          for p in config.masks])
-        if masks.shape != recording.videos.shape:
-            raise InputError(f"the masks have shape {masks.shape[1:]} per view but the videos "
-                             f"{recording.videos.shape[1:]}; give one mask per video frame.")
-        return masks
+        masks = []
+        for p, name in zip(config.masks, recording.rig.names, strict=True):
+            masks.append(read_masks(p, (recording.start, recording.start + T)))
+            if masks[-1].shape != recording.videos.shape[1:]:
+                raise InputError(f"{p} (camera {name}): masks of shape {masks[-1].shape} for "
+                                 f"frames of shape {recording.videos.shape[1:]} (T, H, W); "
+                                 "give one mask per video frame, of the video's size.")
+        return np.stack(masks)
     return np.stack([seg.masks for seg in segment_views(config, recording, progress)])
 
 
@@ -313,8 +326,11 @@ def segment_views(config: Config, recording: Recording, progress: Progress | Non
     return out
 
 
-def run(config: Config, progress: Progress | None = None) -> Result:
-    """The whole pipeline from a config: read, segment, skeletonise, reconstruct."""
+def run(config: Config, progress: Progress | None = None, silhouettes_made=None) -> Result:
+    """The whole pipeline from a config: read, segment, skeletonise, reconstruct.
+    ``silhouettes_made(recording, masks, segmentations)``, if given, is called once the
+    silhouettes are made (``segmentations``: None when they came from another tool), before
+    the stages that may refuse them."""
     timer = StageTimer()
     with timer.stage("read"):
         recording = load_recording(config)
@@ -325,6 +341,8 @@ def run(config: Config, progress: Progress | None = None) -> Result:
             masks = np.stack([seg.masks for seg in segmentations])
         else:
             masks = load_silhouettes(config, recording, progress)
+    if silhouettes_made is not None:
+        silhouettes_made(recording, masks, segmentations)
     result = track(recording, list(config.annotations), masks,
                    PipelineParams.from_config(config), progress)
     result.segmentations = segmentations
@@ -342,10 +360,32 @@ def track_config(config_path: str | Path, out: str | Path, progress: Progress | 
     pipeline, write every result file into ``out`` and, with ``report``, the pictures and
     ``report.html`` (:func:`octojax.io.report.write_report`). Returns (Result, {name: path
     written})."""
+    from octojax.io import write_npz
     from octojax.io.report import write_pyramid_pictures, write_report
+    from octojax.io.results import check_output_folder
 
     config = load_config(config_path)
-    result = run(config, progress)
+    out = check_output_folder(out)
+    for stale in ("evaluation.json", *(p.name for p in out.glob("pyramid_*.png"))):
+        (out / stale).unlink(missing_ok=True)  # a report must not show an earlier run's
+    made = {}
+
+    def keep(recording, masks, segmentations):
+        made.update(rec=recording, masks=masks, segs=segmentations)
+
+    try:
+        result = run(config, progress, keep)
+    except InputError as err:
+        if made.get("segs") is None:
+            raise
+        # SWA's silhouettes may be what the later stages refused: keep them to look at
+        frame = made["rec"].start + np.arange(made["masks"].shape[1])
+        kept = [write_npz(out / "silhouettes.npz", masks=made["masks"], frame=frame),
+                *write_pyramid_pictures(made["segs"], made["rec"].rig.names, out)]
+        raise InputError(f"{err}\n(the silhouettes came from the SWA segmentation and may be "
+                         "what is wrong; they are written to "
+                         f"{', '.join(str(p) for p in kept)}: if they miss the arm, choose "
+                         "another level or other clicks, e.g. with `octojax annotate`)") from None
     files = write_result(result, out, config.to_dict())
     if result.segmentations is not None:
         for path in write_pyramid_pictures(result.segmentations, result.names, out):

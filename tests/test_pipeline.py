@@ -108,6 +108,13 @@ def _short_video(doc, scene):
     doc["recording"].remove("frames")  # read whole videos: their lengths differ
 
 
+def _cam1_at_30_fps(doc, scene):
+    from octojax.io import read_video, write_video
+
+    write_video(scene / "cam1.avi", read_video(scene / "cam1.avi"), 30.0)
+    doc["recording"].remove("fps")  # the videos' own rates: 20 and 30
+
+
 @pytest.mark.parametrize("change, message", [
     (lambda d, s: (s / "cam1.avi").unlink(), "cam1.avi: video not found"),
     (_two_cams_three_videos, "holds 2 cameras but the config lists 3 videos"),
@@ -124,6 +131,11 @@ def _short_video(doc, scene):
     (lambda d, s: d["segmentation"].__setitem__("scale", 2.0), "scale must be in (0, 1]"),
     (lambda d, s: d["annotation"][0].__setitem__("level", 0), "pyramid level ≥ 1"),
     (lambda d, s: d["segmentation"].__setitem__("sclae", 0.5), "sclae"),
+    (lambda d, s: write_npz(s / "masks_cam1.npz", masks=np.zeros((4, 240, 320), bool)),
+     "masks_cam1.npz (camera cam1): masks of shape (4, 240, 320)"),
+    (_cam1_at_30_fps, "frame rates differ"),
+    (lambda d, s: d.add("skeleton", {"threshold": -1.0}), "threshold must be a number > 0"),
+    (lambda d, s: d.add("skeleton", {"levels": 0}), "levels"),
 ])
 def test_user_mistakes_stop_with_one_message(demo, tmp_path, change, message, capsys):
     cfg = _edit(demo, tmp_path, change)
@@ -240,3 +252,56 @@ def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path,
                        and float(r["frame_min"]) <= f <= float(r["frame_max"]) for r in chosen)
         assert max(float(r["x_max"]) for r in rows) <= 639
         assert max(float(r["y_max"]) for r in rows) <= 479
+
+
+def test_track_output_folder_mistakes_stop_before_the_work(demo, tmp_path, capsys):
+    cfg = demo / "scene" / "config.toml"
+    (tmp_path / "afile").write_text("")
+    for out in (tmp_path / "afile", tmp_path / "afile" / "r"):
+        assert main(["track", str(cfg), "--out", str(out), "--no-report"]) == 2
+        assert "give --out a folder" in capsys.readouterr().err
+
+
+def test_track_into_an_earlier_result_keeps_nothing_stale(demo, tmp_path, monkeypatch):
+    """Re-running into a folder: an earlier evaluation and pyramid pictures are removed
+    (the report would show them as this run's); run.json's paths are absolute."""
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "evaluation.json").write_text("{}")
+    (out / "pyramid_cam0.png").write_bytes(b"old")
+    monkeypatch.chdir(demo)
+    assert main(["track", "scene/config.toml", "--out", str(out), "--no-report"]) == 0
+    assert not (out / "evaluation.json").exists() and not (out / "pyramid_cam0.png").exists()
+    config = json.loads((out / "run.json").read_text())["config"]
+    assert config["calibration"] == str(demo / "scene" / "calibration.toml")
+    assert all(p.startswith("/") for p in config["videos"] + config["masks"])
+
+
+def test_swa_silhouettes_refused_later_are_written_to_look_at(demo, tmp_path, monkeypatch,
+                                                             capsys):
+    """When the annotations' check refuses SWA's silhouettes, they (and the pyramid
+    pictures) are written, and the error says they may be what is wrong."""
+    import octojax.segment as segment
+
+    def swa(doc, scene):
+        doc["segmentation"].remove("masks")
+        doc["segmentation"]["scale"] = 0.25
+
+    real = segment.segment_video
+
+    def a_corner_only(*args, **kwargs):  # as if SWA had chosen a segment off the arm
+        seg = real(*args, **kwargs)
+        seg.masks = np.zeros_like(seg.masks)
+        seg.masks[:, :20, :20] = True
+        return seg
+
+    monkeypatch.setattr(segment, "segment_video", a_corner_only)
+    cfg = _edit(demo, tmp_path, swa)
+    out = tmp_path / "out"
+    assert main(["track", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "does not overlap" in err and "came from the SWA segmentation" in err
+    kept = read_npz(out / "silhouettes.npz")
+    assert kept["masks"].shape == (2, 4, 480, 640) and kept["masks"][:, :, :20, :20].all()
+    assert kept["frame"].tolist() == [0, 1, 2, 3]
+    assert (out / "pyramid_cam0.png").read_bytes().startswith(b"\x89PNG")

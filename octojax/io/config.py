@@ -73,11 +73,12 @@ class Config:
     source: Path | None = None
 
     def to_dict(self) -> dict:
-        """A JSON-friendly copy (paths as strings), as stored in run.json."""
+        """A JSON-friendly copy (paths as absolute strings, so the commands reading run.json
+        find the files from any folder), as stored in run.json."""
 
         def plain(v):
             if isinstance(v, Path):
-                return str(v)
+                return str(v.absolute())
             if isinstance(v, np.ndarray):
                 return v.tolist()
             if isinstance(v, tuple | list):
@@ -164,6 +165,7 @@ def load_config(path: str | Path, annotations: bool = True) -> Config:
 
     ``annotations=False`` skips the [[annotation]] tables (``Config.annotations`` is empty):
     for ``octojax annotate``, which writes them."""
+    from octojax.pipeline import PipelineParams
     from octojax.reconstruct import ReconstructionParams
     from octojax.segment import SWAParams, segmentation_params
     from octojax.skeleton import BackboneParams
@@ -228,15 +230,15 @@ def load_config(path: str | Path, annotations: bool = True) -> Config:
     _check_keys(rc, rc_types, "[reconstruction]", path)
     reconstruction = _typed(rc, rc_types, "reconstruction", path)
     segmentation = _typed(seg, seg_types, "segmentation", path)
-    try:  # the parameter classes check ranges
+    config = Config(videos, base / rec["calibration"], None if fps is None else float(fps),
+                    frames, annotations, masks, segmentation, skeleton, backbone, temporal,
+                    reconstruction, path)
+    try:  # the parameter classes check ranges, before any work
         segmentation_params(segmentation)
-        BackboneParams(**backbone)
-        ReconstructionParams(**reconstruction)
+        PipelineParams.from_config(config)
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
-    return Config(videos, base / rec["calibration"], None if fps is None else float(fps), frames,
-                  annotations, masks, segmentation, skeleton, backbone, temporal,
-                  reconstruction, path)
+    return config
 
 
 def read_annotations(doc: dict, n_views: int, path: Path) -> tuple[ViewAnnotation, ...]:

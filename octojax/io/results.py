@@ -5,7 +5,7 @@ Files in ``DIR``::
     backbone3d.npz   points (T, N, 3) world units, valid (T, N), reprojection_error (T, N) px,
                      time (T,) s, frame (T,) video frame indices, flags (T,)
     backbone2d.npz   points (V, T, N, 2) px, valid (V, T, N), flags (V, T)
-    silhouettes.npz  masks (V, T, H, W) bool
+    silhouettes.npz  masks (V, T, H, W) bool, frame (T,) video frame indices
     backbone3d.csv   long format: frame, time, s (arc length from the base), x, y, z, valid,
                      error
     run.json         config, versions, timings per stage (compile apart), per-frame flags
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import platform
 from pathlib import Path
 
@@ -38,6 +39,25 @@ def _versions() -> dict:
             "python": platform.python_version()}
 
 
+def check_output_folder(out_dir: str | Path) -> Path:
+    """``out_dir`` checked, before any work whose results would go there: an existing folder
+    or one that can be made (its nearest existing parent a writable folder); an InputError
+    naming it otherwise. Nothing is created."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder; give --out a folder.")
+    parent = out.absolute()
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{out}: cannot be made, {parent} is not a folder; give --out a "
+                         "folder.")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{out}: cannot write results there ({parent} is not writable); "
+                         "give --out a writable folder.")
+    return out
+
+
 def write_result(result, out_dir: str | Path, config: dict | None = None) -> dict[str, Path]:
     """Write every result file into ``out_dir`` (created); returns {name: path}."""
     out = Path(out_dir)
@@ -49,7 +69,8 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
                                 time=result.time, frame=result.frame, flags=result.flags3d),
         "backbone2d": write_npz(out / "backbone2d.npz", points=result.points2d,
                                 valid=result.valid2d, flags=result.flags2d),
-        "silhouettes": write_npz(out / "silhouettes.npz", masks=result.masks),
+        "silhouettes": write_npz(out / "silhouettes.npz", masks=result.masks,
+                                 frame=result.frame),
     }
     path = out / "backbone3d.csv"
     with path.open("w", newline="") as fh:

@@ -200,3 +200,26 @@ def test_npz_errors(tmp_path):
     bad.write_bytes(b"hello")
     with pytest.raises(InputError, match=r"bad\.npz"):
         read_npz(bad)
+
+
+def test_masks_by_frame_number_and_of_one_size(tmp_path):
+    """Masks from ``octojax segment`` carry their video frames: a frame range picks by them
+    (not by position); without ``frame``, mask k is video frame k. Images of another size in
+    a mask folder are refused."""
+    from octojax.io.masks import read_masks
+
+    masks = np.zeros((3, 8, 9), bool)
+    for k in range(3):
+        masks[k, k] = True  # mask k marks row k
+    write_npz(tmp_path / "seg.npz", masks=masks, frame=np.array([1, 2, 3]))
+    assert np.array_equal(read_masks(tmp_path / "seg.npz", (2, 4)), masks[1:])
+    assert np.array_equal(read_masks(tmp_path / "seg.npz"), masks)
+    with pytest.raises(InputError, match="frames 1–3.*needs frame 0"):
+        read_masks(tmp_path / "seg.npz", (0, 2))
+    write_npz(tmp_path / "plain.npz", masks=masks)
+    assert np.array_equal(read_masks(tmp_path / "plain.npz", (1, 3)), masks[1:])
+    folder = tmp_path / "pngs"
+    write_image_folder(folder, np.zeros((2, 8, 9), np.uint8))
+    cv2.imwrite(str(folder / "z_last.png"), np.zeros((8, 10), np.uint8))
+    with pytest.raises(InputError, match="one size"):
+        read_masks(folder)
