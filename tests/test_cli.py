@@ -42,6 +42,11 @@ def test_calibrate_object_from_csv(tmp_path, capsys):
     got = read_calibration(out)
     assert got.image_sizes == ((640, 480), (640, 480))
     np.testing.assert_allclose(got.cameras.focal, rig.cameras.focal, rtol=0.01)
+    rc = main(["calibrate", "object", "--points-world", str(tmp_path / "world.csv"),
+               "--points-image", str(tmp_path / "cam0.csv"),
+               "--points-image", str(tmp_path / "cam1.csv"), "--names", "left",
+               "--out", str(tmp_path / "named.toml")])
+    assert rc == 2 and "--names gives 1 name(s) for 2 cameras" in capsys.readouterr().err
 
 
 def test_user_errors_are_one_clear_message(tmp_path, capsys):
