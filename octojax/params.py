@@ -12,6 +12,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+
+def is_int(value) -> bool:
+    """A whole number given as one (Python or numpy integer; not a bool, not a float) — for
+    the parameter classes' checks."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)
 
 
 def traced_floats(params):

@@ -34,6 +34,7 @@ from octojax.reconstruct import FLAGS as FLAGS3D
 from octojax.reconstruct import ReconstructionParams, reconstruct
 from octojax.skeleton import FLAGS as FLAGS2D
 from octojax.skeleton import BackboneParams, PoissonParams, describe_flags
+from octojax.skeleton.measure import check_threshold
 
 log = logging.getLogger(__name__)
 
@@ -71,9 +72,7 @@ class PipelineParams:
     reconstruction: ReconstructionParams = field(default_factory=ReconstructionParams)
 
     def __post_init__(self):
-        if not 0 < self.threshold < np.inf:
-            raise InputError(f"the skeletal-point threshold must be a number > 0 (κ̃ above it "
-                             f"marks skeletal points; the method's 2); got {self.threshold}.")
+        check_threshold(self.threshold)
 
     @classmethod
     def from_config(cls, config: Config) -> PipelineParams:

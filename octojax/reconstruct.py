@@ -16,6 +16,8 @@ Pure JAX, ``vmap`` over frames, differentiable with respect to the cameras.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -25,7 +27,7 @@ from jaxtyping import Array, Bool, Float, Int
 from octojax.errors import InputError
 from octojax.geometry import Rig, fundamental_from_projections, project, triangulate
 from octojax.geometry.curve_matching import match_curves
-from octojax.params import traced_floats
+from octojax.params import is_int, traced_floats
 from octojax.skeleton.curve import evaluate_spline, fit_smoothing_spline, resample_by_arc_length
 
 #: Per-frame flag bits of :class:`Backbone3D`.
@@ -72,13 +74,21 @@ class ReconstructionParams(eqx.Module):
     max_view_error: float = 2.0
 
     def __check_init__(self):
-        if self.n_points < 2:
-            raise InputError(f"ReconstructionParams.n_points must be ≥ 2; got {self.n_points}.")
-        if not 0.0 <= float(self.min_matched) <= 1.0:
-            raise InputError("ReconstructionParams.min_matched must lie in [0, 1]; got "
-                             f"{self.min_matched}.")
-        if self.n_basis < 4:
-            raise InputError(f"ReconstructionParams.n_basis must be ≥ 4; got {self.n_basis}.")
+        def check(name, ok, valid):
+            if not ok(getattr(self, name)):
+                raise InputError(f"ReconstructionParams.{name} must be {valid}; got "
+                                 f"{getattr(self, name)!r}.")
+
+        for name, low in (("n_points", 2), ("max_candidates", 1), ("n_basis", 4),
+                          ("robust_iterations", 0)):
+            check(name, lambda v, low=low: is_int(v) and v >= low, f"an integer ≥ {low}")
+        check("min_angle", lambda v: 0 <= v < 90, "in [0, 90) (degrees)")
+        check("smoothing", lambda v: 0 < v < math.inf,
+              "finite and > 0 (the penalty keeps the spline fit regular where points are missing)")
+        check("smoothing_2d", lambda v: 0 <= v < math.inf, "finite and ≥ 0 (0: no refit)")
+        check("min_matched", lambda v: 0 <= v <= 1, "in [0, 1]")
+        check("max_error", lambda v: v > 0, "> 0 (pixels)")
+        check("max_view_error", lambda v: v >= 0, "≥ 0 (pixels)")
 
 
 class Backbone3D(eqx.Module):
@@ -203,6 +213,10 @@ def _smooth_2d(curve, ok, params: ReconstructionParams):
 
 def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
     V, N = curves.shape[:2]
+    if params.n_basis > N:  # static: checked once, when traced
+        raise InputError(f"ReconstructionParams.n_basis = {params.n_basis} exceeds the {N} "
+                         "points of each 2D curve that the splines are fitted to (the fit "
+                         "costs n_basis³ per frame); use n_basis ≤ the curves' points.")
     curves = jax.vmap(lambda c, ok: _smooth_2d(c, ok, params))(curves, valid)
     counts = jnp.sum(valid, axis=1)
     has_view = counts >= 2

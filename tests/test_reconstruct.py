@@ -144,8 +144,19 @@ def test_bad_inputs():
         reconstruct(rig, x[:1], valid[:1])
     with pytest.raises(InputError, match="valid"):
         reconstruct(rig, x, valid[:, :1])
-    with pytest.raises(InputError, match="n_points"):
-        ReconstructionParams(n_points=1)
+    with pytest.raises(InputError, match="n_basis = 10000 exceeds the"):
+        reconstruct(rig, x, valid, ReconstructionParams(n_basis=10000))
+
+
+@pytest.mark.parametrize("field, value", [
+    ("n_points", 1), ("n_points", 100.0), ("min_angle", -1.0), ("min_angle", 90.0),
+    ("max_candidates", 0), ("n_basis", 3), ("smoothing", -1.0),
+    ("smoothing", 0.0), ("smoothing_2d", -0.3), ("robust_iterations", -1),
+    ("min_matched", 1.5), ("max_error", -1.0), ("max_error", 0.0), ("max_view_error", -1.0)])
+def test_bad_params_name_the_field(field, value):
+    ReconstructionParams()  # the defaults are valid
+    with pytest.raises(InputError, match=f"ReconstructionParams.{field} must be"):
+        ReconstructionParams(**{field: value})
 
 
 def test_nearest_points_on_a_polyline():

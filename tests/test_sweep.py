@@ -123,7 +123,7 @@ def test_parameter_names_and_values_are_checked(swept):
     assert sweep_script.parse_params(["backbone.temporal=true,false", "skeleton.levels=3"]) == {
         "backbone.temporal": [True, False], "skeleton.levels": [3]}
     config = load_config(swept["out"] / "scene" / "config.toml")
-    with pytest.raises(InputError, match="backbone.th_dist=0.*th_dist must be > 0"):
+    with pytest.raises(InputError, match="backbone.th_dist=0.*th_dist must be finite and ≥ 1"):
         sweep_script.parse_params(["backbone.th_dist=0,3"], config)
     with pytest.raises(InputError, match="segmentation.masks|masks"):
         sweep_script.parse_params(["segmentation.scale=0.5"], config)

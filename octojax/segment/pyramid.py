@@ -16,6 +16,7 @@ each row's strongest entry is kept. Level 0's labels are the voxels themselves.
 from __future__ import annotations
 
 import ctypes
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -25,6 +26,7 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from octojax.errors import InputError
+from octojax.params import is_int
 from octojax.segment.coarsen import (
     GALERKIN_METHODS,
     Interpolation,
@@ -79,6 +81,19 @@ class SWAParams:
     galerkin: str = "auto"
 
     def __post_init__(self):
+        def check(name, ok, valid):
+            if not ok(getattr(self, name)):
+                raise InputError(f"SWA `{name}` must be {valid}; got {getattr(self, name)!r}.")
+
+        # alpha = 0 would make every finest coupling 1: the graph would not see the image
+        check("alpha", lambda v: 0 < v < math.inf, "finite and > 0")
+        check("beta", lambda v: 0 < v < 1, "in (0, 1)")
+        for name in ("alpha_intensity", "alpha_std"):
+            check(name, lambda v: 0 <= v < math.inf, "finite and ≥ 0 (0: off)")
+        for name in ("std_from", "max_levels"):
+            check(name, lambda v: is_int(v) and v >= 1, "an integer ≥ 1")
+        check("drop", lambda v: 0 <= v < 1, "in [0, 1)")
+        check("min_shrink", lambda v: 0 < v <= 1, "in (0, 1]")
         if self.galerkin not in GALERKIN_METHODS:
             raise InputError(f"SWA `galerkin` must be one of {GALERKIN_METHODS}; got "
                              f"{self.galerkin!r}.")

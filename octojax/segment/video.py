@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from octojax.errors import InputError
+from octojax.params import is_int
 from octojax.segment.pyramid import (
     Pyramid,
     SWAParams,
@@ -47,7 +48,7 @@ class SegmentationParams:
             raise InputError(f"segmentation scale must be in (0, 1]; got {self.scale}.")
         for name in ("window", "overlap"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            if not is_int(value) or value < 0:
                 raise InputError(f"segmentation {name} must be a whole number of frames ≥ 0; "
                                  f"got {value!r}.")
         # a window without clicks continues its neighbour's silhouette over shared frames
@@ -137,8 +138,7 @@ def segment_video(video, clicks, level: int | str = "auto",
         raise InputError(f"a click lies outside the {W}×{H} video of {T} frames: "
                          f"{clicks.tolist()}.")
     clicks[:, 2] = np.round(clicks[:, 2])  # a click is in one frame: its window is that one's
-    if not (level == "auto" or (isinstance(level, (int, np.integer))
-                                and not isinstance(level, bool) and level >= 1)):
+    if not (level == "auto" or (is_int(level) and level >= 1)):
         raise InputError(f"`level` must be \"auto\" or a pyramid level ≥ 1; got {level!r}.")
     small, sx, sy = downscale(video, params.scale)
     h, w = small.shape[1:]

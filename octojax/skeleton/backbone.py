@@ -42,7 +42,8 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
-from octojax.params import traced_floats
+from octojax.errors import InputError
+from octojax.params import is_int, traced_floats
 from octojax.skeleton.curve import (
     arc_length,
     evaluate_spline,
@@ -112,18 +113,29 @@ class BackboneParams(eqx.Module):
     max_jump: float = 40.0
 
     def __check_init__(self):
-        positive = ("th_dist", "gap_dist", "max_points", "n_starts", "n_basis", "history")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"BackboneParams.{name} must be > 0; got {getattr(self, name)}.")
-        if self.gap_dist < self.th_dist:
-            raise ValueError("BackboneParams.gap_dist must be ≥ th_dist; got "
-                             f"{self.gap_dist} < {self.th_dist}.")
-        if self.n_points < 2 or self.n_basis < 4:
-            raise ValueError("BackboneParams needs n_points ≥ 2 and n_basis ≥ 4; got "
-                             f"{self.n_points}, {self.n_basis}.")
-        if self.prune_length < 0:
-            raise ValueError(f"BackboneParams.prune_length must be ≥ 0; got {self.prune_length}.")
+        def check(name, ok, valid):
+            if not ok(getattr(self, name)):
+                raise InputError(f"BackboneParams.{name} must be {valid}; got "
+                                 f"{getattr(self, name)!r}.")
+
+        for name, low in (("prune_length", 0), ("history", 1), ("max_points", 1),
+                          ("n_starts", 1), ("n_points", 2), ("n_basis", 4)):
+            check(name, lambda v, low=low: is_int(v) and v >= low, f"an integer ≥ {low}")
+        check("n_basis", lambda v: v <= self.max_points,
+              f"≤ max_points = {self.max_points} (the spline is fitted to at most that many"
+              " stroke points)")
+        # the nearest stroke neighbours are 1 px away; the radii also set array sizes
+        check("th_dist", lambda v: 1 <= v < math.inf, "finite and ≥ 1 (pixels)")
+        check("gap_dist", lambda v: self.th_dist <= v < math.inf,
+              f"finite and ≥ th_dist = {self.th_dist} (pixels)")
+        for name in ("max_turn", "gap_turn"):
+            check(name, lambda v: 0 < v <= 180, "in (0, 180] (degrees)")
+        check("smoothing", lambda v: 0 < v < math.inf,
+              "finite and > 0 (the penalty keeps the spline fit regular)")
+        for name in ("min_length", "reach"):
+            check(name, lambda v: v >= 0, "≥ 0 (pixels)")
+        check("min_used", lambda v: 0 <= v <= 1, "in [0, 1]")
+        check("max_jump", lambda v: v > 0, "> 0 (pixels)")
 
 
 class Backbone(eqx.Module):
@@ -178,11 +190,11 @@ def pad_polygon(polygon, size: int | None = None) -> np.ndarray:
     Padding to a few sizes keeps one compiled kernel for many polygons."""
     polygon = np.asarray(polygon, np.float32)
     if polygon.ndim != 2 or polygon.shape[1] != 2 or len(polygon) < 3:
-        raise ValueError("a polygon must have shape (M ≥ 3, 2) pixels (x, y); got"
+        raise InputError("a polygon must have shape (M ≥ 3, 2) pixels (x, y); got"
                          f" {polygon.shape}.")
     size = -(-len(polygon) // 32) * 32 if size is None else size
     if size < len(polygon):
-        raise ValueError(f"cannot pad a polygon of {len(polygon)} vertices to {size}.")
+        raise InputError(f"cannot pad a polygon of {len(polygon)} vertices to {size}.")
     return np.concatenate([polygon, np.repeat(polygon[-1:], size - len(polygon), 0)])
 
 
@@ -390,7 +402,7 @@ def _polygons(caller, proximal, distal):
     """Both polygons or neither; host polygons are padded to a bucketed size (one compiled
     kernel for many), traced ones (inside vmap) pass as they are."""
     if (proximal is None) != (distal is None):
-        raise ValueError(f"{caller} needs both polygons (proximal and distal) or neither.")
+        raise InputError(f"{caller} needs both polygons (proximal and distal) or neither.")
     if proximal is None:
         return None, None
 
@@ -537,7 +549,7 @@ def track_backbones(
     points = jnp.asarray(points, bool)
     masks = jnp.asarray(masks, bool)
     if points.ndim != 3 or points.shape != masks.shape:
-        raise ValueError("track_backbones needs points and masks of one shape (T, H, W); got "
+        raise InputError("track_backbones needs points and masks of one shape (T, H, W); got "
                          f"{points.shape} and {masks.shape}.")
     return _track(points, masks, prox, dist, params, temporal)
 

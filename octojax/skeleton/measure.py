@@ -10,10 +10,13 @@ where U = 0, both measures are 0). Disk check: κ̃ = (R² − r²) / (2 r²).
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from octojax.errors import InputError
 from octojax.skeleton.poisson import solve_poisson_stack
 
 
@@ -92,10 +95,21 @@ def skeletal_points(
     return points
 
 
+def check_threshold(threshold) -> None:
+    """Raises :class:`~octojax.errors.InputError` unless ``threshold`` is finite and > 0.
+    κ̃ has the sign of the level sets' curvature: > 0 from the medial ridge out to the rim
+    (where it falls to 0), < 0 only by concave parts of the outline, so a threshold ≤ 0 no
+    longer singles out the ridge."""
+    if not 0 < threshold < math.inf:
+        raise InputError("`threshold` (skeletal points: κ̃ above it) must be finite and > 0 "
+                         f"(1–4 are typical); got {threshold!r}.")
+
+
 def skeletal_points_from_masks(masks, threshold: float = 2.0, poisson=None) -> Bool[Array, ...]:
     """Masks (..., H, W) bool → skeletal points (..., H, W) bool on the medial ridge:
     :func:`~octojax.skeleton.solve_poisson_stack` (``poisson``: its ``PoissonParams``), then
     κ̃ (:func:`skeletal_measure`) and :func:`skeletal_points` with U, frame by frame."""
+    check_threshold(threshold)
     U = solve_poisson_stack(masks, poisson).U
     shape = U.shape
     U = U.reshape((-1,) + shape[-2:])

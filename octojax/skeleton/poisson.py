@@ -40,6 +40,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from octojax.errors import InputError
+from octojax.params import is_int
 
 
 class PoissonParams(eqx.Module):
@@ -64,12 +65,18 @@ class PoissonParams(eqx.Module):
     omega: float = 0.8
 
     def __check_init__(self):
+        for name in ("max_steps", "levels", "smoothing"):
+            v = getattr(self, name)
+            if not is_int(v) or v < 1:
+                raise InputError(f"PoissonParams.{name} must be an integer ≥ 1; got {v!r}.")
+        if self.levels > 12:
+            raise InputError("PoissonParams.levels must be ≤ 12 (a frame's layout is at least "
+                             "2**(levels − 1) cells on a side: 12 levels make it 2048 × 2048); "
+                             f"got {self.levels}.")
         if not 0 < self.rtol < 1:
-            raise InputError(f"PoissonParams.rtol must be in (0, 1); got {self.rtol}.")
-        if self.levels < 1 or self.smoothing < 1 or self.max_steps < 1:
-            raise InputError("PoissonParams.levels, smoothing and max_steps must be ≥ 1.")
+            raise InputError(f"PoissonParams.rtol must be in (0, 1); got {self.rtol!r}.")
         if not 0 < self.omega <= 1:
-            raise InputError(f"PoissonParams.omega must be in (0, 1]; got {self.omega}.")
+            raise InputError(f"PoissonParams.omega must be in (0, 1]; got {self.omega!r}.")
 
 
 RESULT_SUCCESS = 0

@@ -166,6 +166,16 @@ def test_galerkin_on_a_cpu_is_scipys(pyramid, monkeypatch):
         SWAParams(galerkin="dense")
 
 
+@pytest.mark.parametrize("field, value", [
+    ("alpha", -10.0), ("alpha", 0.0), ("beta", -0.2), ("beta", 1.0), ("alpha_intensity", -1.0),
+    ("alpha_std", -1.0), ("std_from", 0), ("std_from", 1.5), ("drop", 2.0), ("drop", -0.1),
+    ("min_shrink", 0.0), ("min_shrink", 1.5), ("max_levels", 0), ("max_levels", 3.0)])
+def test_bad_params_name_the_field(field, value):
+    SWAParams()  # the defaults are valid
+    with pytest.raises(InputError, match=f"`{field}` must be"):
+        SWAParams(**{field: value})
+
+
 def test_rounds_in_stages_give_the_same_bits(monkeypatch):
     # large graphs run the seed rounds and the Galerkin inserts in stages, over the entries
     # still to do gathered into shorter arrays; forced into stages here (fresh compilations,

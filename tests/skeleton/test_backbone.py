@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import skimage.measure
 
+from octojax.errors import InputError
 from octojax.metrics import curve_distances, curve_errors, end_to_end_error
 from octojax.skeleton import (
     FLAGS,
@@ -95,12 +96,23 @@ def test_empty_and_tiny_inputs_are_flagged_not_numbers(caplog):
     assert int(bb.flags) & FLAGS["short"] and not np.asarray(bb.valid).any()
     compiled = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
     assert not [c for c in compiled if "_trace" in c], compiled
-    with pytest.raises(ValueError, match="both polygons"):
+    with pytest.raises(InputError, match="both polygons"):
         trace_backbone(mask, mask, square, None)
-    with pytest.raises(ValueError, match="gap_dist"):
-        BackboneParams(th_dist=5.0, gap_dist=2.0)
-    with pytest.raises(ValueError, match="polygon"):
+    with pytest.raises(InputError, match="polygon"):
         pad_polygon(np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize("field, value", [
+    ("prune_length", -1), ("prune_length", 2.0), ("th_dist", 0.0), ("th_dist", 0.5),
+    ("th_dist", math.inf), ("gap_dist", 2.0), ("gap_dist", math.inf), ("max_turn", 0.0),
+    ("max_turn", 181.0), ("history", 0), ("gap_turn", -5.0), ("max_points", 0),
+    ("n_starts", 0), ("n_points", 1), ("n_basis", 3), ("n_basis", 4096), ("n_basis", 48.0),
+    ("smoothing", 0.0), ("smoothing", math.nan), ("min_length", -1.0), ("reach", -1.0),
+    ("min_used", 1.5), ("max_jump", 0.0)])
+def test_bad_params_name_the_field(field, value):
+    BackboneParams()  # the defaults are valid
+    with pytest.raises(InputError, match=f"BackboneParams.{field} must be"):
+        BackboneParams(**{field: value})
 
 
 def tube(shape, centre_line, radius):

@@ -1,5 +1,7 @@
 """The Poisson solve against analytic shapes and SciPy's direct solve of the same system."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,7 +9,12 @@ import pytest
 from reference import spsolve_poisson
 
 from octojax.errors import InputError
-from octojax.skeleton import PoissonParams, solve_poisson, solve_poisson_stack
+from octojax.skeleton import (
+    PoissonParams,
+    skeletal_points_from_masks,
+    solve_poisson,
+    solve_poisson_stack,
+)
 
 
 def _grid(n):
@@ -107,6 +114,22 @@ def test_windowed_solve_and_stack():
         solve_poisson_stack(masks, batch="pmap")
     with pytest.raises(InputError, match="rtol"):
         PoissonParams(rtol=2.0)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("rtol", 0.0), ("rtol", -1e-4), ("rtol", 1.0), ("max_steps", 0), ("max_steps", 10.0),
+    ("levels", 0), ("levels", 13), ("levels", 4.0), ("smoothing", 0), ("omega", 0.0),
+    ("omega", 1.5)])
+def test_bad_params_name_the_field(field, value):
+    PoissonParams()  # the defaults are valid
+    with pytest.raises(InputError, match=f"PoissonParams.{field} must be"):
+        PoissonParams(**{field: value})
+
+
+@pytest.mark.parametrize("threshold", [-1.0, 0.0, math.inf, math.nan])
+def test_bad_threshold_is_refused_before_the_solve(threshold):
+    with pytest.raises(InputError, match="threshold"):
+        skeletal_points_from_masks(np.ones((1, 8, 8), bool), threshold)
 
 
 def test_gradients_wrt_rhs_and_soft_mask():
