@@ -22,6 +22,7 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.geometry import Camera, Rig, look_at
+from octojax.params import is_int
 from octojax.synth.movements import Movement, make_movement
 from octojax.synth.render import cast_ellipsoid, cast_tube, pixel_rays, sphere_parameters
 
@@ -247,7 +248,8 @@ def make_scene(
     ----------
     preset : movement model ("reach", "curl", "swing"); difficulty : "easy" | "medium" | "hard".
     views : cameras (≥ 2); frames : T; fps : frames per second (duration = frames / fps).
-    size : (width, height) pixels; distortion : give the lenses radial distortion.
+    size : (width, height) pixels, at least 64 × 48, not taller than wide; distortion : give
+    the lenses radial distortion.
     baseline_deg : angle between neighbouring cameras (60–100°).
     length, base_radius (mm), taper (tip/base radius), n_points (truth samples per frame).
     seed : everything random (movement jitter, rig jitter, textures, noise) follows from it.
@@ -256,6 +258,8 @@ def make_scene(
     if difficulty not in DIFFICULTIES:
         raise InputError(f"`difficulty` must be one of {sorted(DIFFICULTIES)}; got"
                          f" {difficulty!r}.")
+    _check_timing(frames, fps)
+    _check_size(size)
     diff = DIFFICULTIES[difficulty]
     W, H = size
     move = make_movement(preset, length=length, base_radius=base_radius, taper=taper,
@@ -366,6 +370,28 @@ def make_scene(
                   length=length, base_radius=base_radius, taper=taper, n_points=n_points,
                   seed=seed)
     return Scene(move, rig, videos, masks, backbone2d, calib, notes, fps, difficulty, params)
+
+
+def _check_timing(frames, fps) -> None:
+    if not is_int(frames) or frames < 2:
+        raise InputError(f"`frames` (--frames) must be an integer ≥ 2; got {frames!r}.")
+    if not isinstance(fps, int | float | np.number) or not np.isfinite(fps) or fps <= 0:
+        raise InputError(f"`fps` (--fps) must be a finite number > 0; got {fps!r}.")
+
+
+MIN_SIZE = (64, 48)
+
+
+def _check_size(size) -> None:
+    """Width and height integers of at least ``MIN_SIZE``, width ≥ height: the cameras frame
+    the arm by the image height (their principal points jitter by up to 8 px), so a smaller
+    or a portrait image cuts it off and the annotations leave the image."""
+    ok = (isinstance(size, tuple | list) and len(size) == 2 and all(map(is_int, size))
+          and size[0] >= MIN_SIZE[0] and size[1] >= MIN_SIZE[1] and size[0] >= size[1])
+    if not ok:
+        shown = "x".join(map(str, size)) if isinstance(size, tuple | list) else repr(size)
+        raise InputError(f"`size` (--size) must be WIDTHxHEIGHT integer pixels, at least"
+                         f" {MIN_SIZE[0]}x{MIN_SIZE[1]} and no taller than wide; got {shown}.")
 
 
 def _bucket(n: int, step: int = 32) -> int:

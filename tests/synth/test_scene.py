@@ -147,3 +147,53 @@ def test_bad_parameters():
         make_scene("reach", "extreme", **SMALL)
     with pytest.raises(InputError, match="views"):
         make_scene("reach", views=1, **SMALL)
+
+
+@pytest.mark.parametrize("fps", [0, -5, 0.0, float("nan"), float("inf"), "20"])
+def test_bad_fps_is_refused_before_rendering(fps, monkeypatch):
+    import octojax.synth.scene
+
+    def no_rendering(*args, **kwargs):
+        raise AssertionError("rendered before checking")
+
+    monkeypatch.setattr(octojax.synth.scene, "make_movement", no_rendering)
+    with pytest.raises(InputError, match=r"`fps` \(--fps\) must be a finite number > 0"):
+        make_scene("reach", frames=6, fps=fps)
+
+
+@pytest.mark.parametrize("frames", [0, 1, -3, 6.0])
+def test_bad_frames_is_refused(frames):
+    with pytest.raises(InputError, match=r"`frames` \(--frames\) must be an integer ≥ 2"):
+        make_scene("reach", frames=frames, size=(64, 48))
+
+
+@pytest.mark.parametrize("size", [(0, 0), (-320, 240), (320, -240), (8, 6), (16, 12),
+                                  (63, 48), (64, 47), (240, 320), (320.0, 240), (320,),
+                                  (True, 1), "320x240"])
+def test_bad_size_is_refused_before_rendering(size, monkeypatch):
+    import octojax.synth.scene
+
+    def no_rendering(*args, **kwargs):
+        raise AssertionError("rendered before checking")
+
+    monkeypatch.setattr(octojax.synth.scene, "make_movement", no_rendering)
+    with pytest.raises(InputError, match=r"`size` \(--size\) must be WIDTHxHEIGHT .* at least"
+                                         r" 64x48 and no taller than wide; got "):
+        make_scene("reach", frames=6, size=size)
+
+
+def test_smallest_size_keeps_the_arm_in_view():
+    scene = make_scene("swing", "easy", views=3, frames=3, size=(64, 48), seed=3)
+    b2d = scene.backbone2d
+    assert np.all((b2d >= 0) & (b2d <= [63, 47]))
+    assert _inside_fraction(b2d, scene.masks) > 0.8
+    for v, note in enumerate(scene.annotations):
+        x, y, f = note.click
+        assert scene.masks[v, f, int(round(y)), int(round(x))]
+
+
+def test_cli_synth_bad_fps_and_size(tmp_path, capsys):
+    for flags, name in ((["--fps", "0"], "fps"), (["--size", "0x0"], "size")):
+        assert main(["synth", str(tmp_path / "s"), "--frames", "3", *flags]) == 2
+        assert f"error: `{name}` (--{name}) must be" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
