@@ -55,8 +55,8 @@ def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--image-size must look like 640x480; got {text!r}")\
-            from None
+        raise argparse.ArgumentTypeError(f"must look like 640x480 (WIDTHxHEIGHT); got "
+                                         f"{text!r}") from None
     return w, h
 
 

@@ -149,8 +149,15 @@ def evaluate(result: dict, truth: dict) -> dict:
         "valid_frames": float(np.mean(np.any(ok, axis=1))), "valid_points": float(np.mean(ok)),
         "frames": T,
     }
+    def per_view(key, like):  # the truth's (V, T', …) array at the result's frames
+        a = np.asarray(truth[key])
+        if a.ndim < 2 or frames.max() >= a.shape[1] or len(a) != len(like):
+            raise ValueError(f"the truth's {key} has shape {a.shape}, but the result has "
+                             f"{len(like)} views and frame {frames.max()}.")
+        return a[:, frames]
+
     if "backbone2d" in truth and "points2d" in result:
-        t2 = np.asarray(truth["backbone2d"], float)[:, frames]
+        t2 = per_view("backbone2d", result["points2d"]).astype(float)
         p2, ok2 = np.asarray(result["points2d"], float), np.asarray(result["valid2d"], bool)
         out["backbone2d"] = []
         for v in range(p2.shape[0]):
@@ -158,7 +165,11 @@ def evaluate(result: dict, truth: dict) -> dict:
                  if ok2[v, f].any()]
             out["backbone2d"].append(_pooled(np.concatenate(d) if d else []))
     if "masks" in truth and "masks" in result:
-        tm = np.asarray(truth["masks"], bool)[:, frames]
+        tm = per_view("masks", result["masks"]).astype(bool)
+        if tm.shape[2:] != np.shape(result["masks"])[2:]:
+            raise ValueError(f"the truth's masks are {tm.shape[3]}×{tm.shape[2]} images, the "
+                             f"result's {np.shape(result['masks'])[3]}×"
+                             f"{np.shape(result['masks'])[2]}.")
         out["iou"] = [float(np.mean(mask_iou(result["masks"][v], tm[v])))
                       for v in range(tm.shape[0])]
     return out

@@ -71,6 +71,15 @@ def test_track_and_evaluate_commands(demo, tmp_path, capsys):
     assert same["backbone3d"]["median"] == pytest.approx(first["backbone3d"]["median"])
 
 
+def test_evaluate_refuses_a_truth_of_fewer_frames_or_views(demo, tmp_path, capsys):
+    truth = read_npz(demo / "scene" / "truth.npz")
+    for key, cut in (("masks", np.s_[:, :2]), ("backbone2d", np.s_[:1])):
+        write_npz(tmp_path / "short.npz", **truth | {key: truth[key][cut]})
+        assert main(["evaluate", str(demo / "result"), "--truth",
+                     str(tmp_path / "short.npz")]) == 2
+        assert f"the truth's {key} has shape" in capsys.readouterr().err
+
+
 def _edit(demo, tmp_path, change):
     """A copy of the demo's scene folder with its config changed by ``change(doc)``."""
     scene = tmp_path / "scene"
@@ -134,7 +143,7 @@ def _cam1_at_30_fps(doc, scene):
     (lambda d, s: write_npz(s / "masks_cam1.npz", masks=np.zeros((4, 240, 320), bool)),
      "masks_cam1.npz (camera cam1): masks of shape (4, 240, 320)"),
     (_cam1_at_30_fps, "frame rates differ"),
-    (lambda d, s: d.add("skeleton", {"threshold": -1.0}), "threshold must be a number > 0"),
+    (lambda d, s: d.add("skeleton", {"threshold": -1.0}), "must be finite and > 0"),
     (lambda d, s: d.add("skeleton", {"levels": 0}), "levels"),
 ])
 def test_user_mistakes_stop_with_one_message(demo, tmp_path, change, message, capsys):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.io.arrays import write_npz
+from octojax.io.arrays import read_npz, write_npz
 from octojax.io.results import read_result
 
 log = logging.getLogger(__name__)
@@ -260,8 +260,9 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
                  progress=None) -> dict[str, Path]:
     """Pictures, kinematics and ``report.html`` of a result folder (module docstring).
 
-    ``truth``: a ground truth .npz (as ``octojax synth`` writes) for the accuracy table; by
-    default ``evaluation.json`` in the folder is used when present. ``overlays=False`` skips the
+    ``truth``: a ground truth .npz (as ``octojax synth`` writes) for the accuracy table,
+    checked before anything is written; by default ``evaluation.json`` in the folder is used
+    when present. ``overlays=False`` skips the
     videos; ``turn_frames`` views make the turning GIF; ``sheet_frames`` frames per view are
     shown in the page. ``progress(stage, done, total)`` is told about each step.
     Returns {name: path written}.
@@ -277,6 +278,16 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     run = _read_run(out)
     V, T = res["points2d"].shape[:2]
     names = tuple(run.get("cameras") or (f"view{v}" for v in range(V)))
+    truth_arrays = read_npz(truth, required=("backbone3d",)) if truth is not None else None
+    if truth_arrays is not None:  # checked before anything is written, as `evaluate` does
+        try:
+            accuracy = evaluate(res, truth_arrays)
+        except ValueError as e:
+            raise InputError(f"{truth}: {e}") from None
+    elif (out / "evaluation.json").is_file():
+        accuracy = json.loads((out / "evaluation.json").read_text())
+    else:
+        accuracy = None
     reasons = _reasons(run, T)
     fps = float(1.0 / np.median(np.diff(res["time"]))) if T > 1 else 1.0
     steps = iter(range(5))
@@ -307,9 +318,7 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
         files |= {p.stem: p for p in paths}
 
     step()
-    truth_arrays = dict(np.load(truth)) if truth is not None else None
-    truth3d = (np.asarray(truth_arrays["backbone3d"])[res["frame"]]
-               if truth_arrays and "backbone3d" in truth_arrays else None)
+    truth3d = truth_arrays["backbone3d"][res["frame"]] if truth_arrays is not None else None
     fig3d = viz.backbones_3d(res["points3d"], res["time"], truth=truth3d)
     png3d = viz.figure_png(fig3d)
     files["backbone3d_png"] = out / "backbone3d.png"
@@ -335,12 +344,6 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     files["quality_png"].write_bytes(quality_png)
 
     step()
-    if truth_arrays is not None:
-        accuracy = evaluate(res, truth_arrays)
-    elif (out / "evaluation.json").is_file():
-        accuracy = json.loads((out / "evaluation.json").read_text())
-    else:
-        accuracy = None
     sheet = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(sheet_frames, T))})
     sheet_img = np.concatenate([np.concatenate([overlay(v, t) for t in sheet], axis=1)
                                 for v in range(V)], axis=0)

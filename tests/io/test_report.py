@@ -15,6 +15,7 @@ from PIL import Image
 
 from octojax.cli import main
 from octojax.demo import demo_rig
+from octojax.errors import InputError
 from octojax.io import read_npz, write_video
 from octojax.io.report import write_report
 from octojax.io.results import write_result
@@ -158,7 +159,8 @@ def test_a_failed_report_keeps_the_results(result_dir, tmp_path, monkeypatch, ca
     result = pickle.loads((result_dir / "result.pkl").read_bytes())
     config = types.SimpleNamespace(to_dict=lambda: {})
     monkeypatch.setattr(octojax.pipeline, "load_config", lambda path: config)
-    monkeypatch.setattr(octojax.pipeline, "run", lambda config, progress=None: result)
+    monkeypatch.setattr(octojax.pipeline, "run",
+                        lambda config, progress=None, silhouettes_made=None: result)
 
     def broken(*args, **kwargs):
         raise RuntimeError("no fonts")
@@ -167,3 +169,29 @@ def test_a_failed_report_keeps_the_results(result_dir, tmp_path, monkeypatch, ca
     _, files = octojax.pipeline.track_config("config.toml", tmp_path / "out")
     assert (tmp_path / "out" / "backbone3d.npz").is_file() and "report" not in files
     assert "the report failed (RuntimeError: no fonts)" in caplog.text
+
+
+def _snapshot(folder) -> dict:
+    return {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
+
+
+@pytest.mark.parametrize("cli", [False, True])
+def test_a_bad_truth_is_refused_before_writing(result_dir, tmp_path, capsys, cli):
+    """As `octojax evaluate` refuses it: a missing file, or fewer frames than the result."""
+    import shutil
+
+    copy = tmp_path / "r"
+    shutil.copytree(result_dir, copy)
+    short = tmp_path / "short.npz"
+    np.savez(short, backbone3d=np.stack([_arm(t) for t in range(T - 2)]))
+    for truth, message in ((tmp_path / "missing.npz", "missing.npz: file not found"),
+                           (short, f"short.npz: the result has frame {T - 1} but the truth only"
+                                   f" {T - 2} frames")):
+        before = _snapshot(copy)
+        if cli:
+            assert main(["report", str(copy), "--truth", str(truth)]) == 2
+            assert message in capsys.readouterr().err
+        else:
+            with pytest.raises(InputError, match=re.escape(message)):
+                write_report(copy, truth=truth, turn_frames=4)
+        assert _snapshot(copy) == before
