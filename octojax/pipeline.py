@@ -168,7 +168,7 @@ def track(
     """
     import jax.numpy as jnp
 
-    from octojax.skeleton import skeletal_points_from_masks, track_backbones
+    from octojax.skeleton import RESULT_MAX_STEPS, skeletal_points_and_solution, track_backbones
 
     params = PipelineParams() if params is None else params
     progress = _no_progress if progress is None else progress
@@ -187,7 +187,10 @@ def track(
 
     progress("skeletal points", 0, 1)
     with timer.stage("skeletal_points"):
-        points = np.asarray(skeletal_points_from_masks(masks, params.threshold, params.poisson))
+        points, poisson = skeletal_points_and_solution(masks, params.threshold, params.poisson)
+        points = np.asarray(points)
+        unconverged = ((np.asarray(poisson.result) == RESULT_MAX_STEPS)
+                       & ~np.asarray(poisson.empty))  # (V, T)
     progress("skeletal points", 1, 1)
 
     curves, valid2d, flags2d = [], [], []
@@ -199,7 +202,8 @@ def track(
                                  params.backbone, params.temporal)
             curves.append(np.asarray(bb.curve))
             valid2d.append(np.asarray(bb.valid))
-            flags2d.append(np.asarray(bb.flags))
+            flags2d.append(np.asarray(bb.flags)
+                           | np.where(unconverged[v], FLAGS2D["poisson_max_steps"], 0))
         progress("2D backbones", V, V)
     curves, valid2d, flags2d = np.stack(curves), np.stack(valid2d), np.stack(flags2d)
 

@@ -170,6 +170,18 @@ def test_an_empty_silhouette_is_flagged_and_the_run_goes_on(demo, tmp_path):
     assert load_silhouettes(config, recording).shape == recording.videos.shape
 
 
+def test_a_poisson_solve_stopped_at_max_steps_is_flagged(demo, tmp_path):
+    """A frame whose Poisson solve did not converge keeps its curve but says so."""
+    config = load_config(_edit(demo, tmp_path, lambda d, s: d.add("skeleton",
+                                                                  {"max_steps": 2})))
+    with jax.enable_x64(False):
+        result = run(config)
+    assert all("cam0: poisson_max_steps" in r and "cam1: poisson_max_steps" in r
+               for r in result.reasons)
+    assert "poisson_max_steps" not in str(json.loads(
+        (demo / "result" / "run.json").read_text())["frames"])  # the defaults converge
+
+
 def test_refine_command_writes_a_calibration_and_a_report(demo, tmp_path, capsys):
     """`octojax refine CONFIG --out DIR`: tracks the config (as `octojax track` does), refines
     its cameras with the calibration object's markers (the scene's CSVs), writes a calibration

@@ -66,6 +66,9 @@ FLAGS = {
     # the silhouette's Euler number (parts − holes) is < 1: for one part (the usual case once
     # debris is removed), it encloses a hole — a coil, or parts touching: ambiguous
     "coiled": 512,
+    # (set by the pipeline) the Poisson solve stopped at ``max_steps`` before ``rtol``: the
+    # skeletal measure, and so the ridge the curve follows, is approximate
+    "poisson_max_steps": 1024,
 }
 INVALID = FLAGS["empty"] | FLAGS["short"]
 

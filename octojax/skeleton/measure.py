@@ -109,11 +109,18 @@ def skeletal_points_from_masks(masks, threshold: float = 2.0, poisson=None) -> B
     """Masks (..., H, W) bool → skeletal points (..., H, W) bool on the medial ridge:
     :func:`~octojax.skeleton.solve_poisson_stack` (``poisson``: its ``PoissonParams``), then
     κ̃ (:func:`skeletal_measure`) and :func:`skeletal_points` with U, frame by frame."""
+    return skeletal_points_and_solution(masks, threshold, poisson)[0]
+
+
+def skeletal_points_and_solution(masks, threshold: float = 2.0, poisson=None):
+    """:func:`skeletal_points_from_masks` and the Poisson solution it came from (its
+    ``result`` per frame says whether CG converged within ``max_steps``)."""
     check_threshold(threshold)
-    U = solve_poisson_stack(masks, poisson).U
+    solution = solve_poisson_stack(masks, poisson)
+    U = solution.U
     shape = U.shape
     U = U.reshape((-1,) + shape[-2:])
     flat = jnp.asarray(masks, bool).reshape(U.shape)
     points = jax.vmap(lambda u, m: skeletal_points(skeletal_measure(u)[1], m, threshold, U=u))(
         U, flat)
-    return points.reshape(shape)
+    return points.reshape(shape), solution
