@@ -369,8 +369,6 @@ def track_config(config_path: str | Path, out: str | Path, progress: Progress | 
 
     config = load_config(config_path)
     out = check_output_folder(out)
-    for stale in ("evaluation.json", *(p.name for p in out.glob("pyramid_*.png"))):
-        (out / stale).unlink(missing_ok=True)  # a report must not show an earlier run's
     made = {}
 
     def keep(recording, masks, segmentations):
@@ -389,6 +387,8 @@ def track_config(config_path: str | Path, out: str | Path, progress: Progress | 
                          "what is wrong; they are written to "
                          f"{', '.join(str(p) for p in kept)}: if they miss the arm, choose "
                          "another level or other clicks, e.g. with `octojax annotate`)") from None
+    for stale in ("evaluation.json", *(p.name for p in out.glob("pyramid_*.png"))):
+        (out / stale).unlink(missing_ok=True)  # a report must not show an earlier run's
     files = write_result(result, out, config.to_dict())
     if result.segmentations is not None:
         for path in write_pyramid_pictures(result.segmentations, result.names, out):
