@@ -305,7 +305,7 @@ def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
 
 def labels(pyramid: Pyramid, level: int, d1: float = SHARPEN) -> np.ndarray:
     """Hard labels (T, H, W) int32 of every voxel at ``level`` (0: the voxel index)."""
-    if not 0 <= level <= pyramid.n_levels:
+    if not (is_int(level) and 0 <= level <= pyramid.n_levels):
         raise InputError(f"`level` must be in [0, {pyramid.n_levels}]; got {level}.")
     T, H, W = pyramid.shape
     if level == 0:
@@ -349,7 +349,7 @@ def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Seg
     features: no re-weighting uses them — one by the velocity they give was tried and made
     the clicked segment worse, README — and six more feature columns made every pyramid
     10–20 % slower.)*"""
-    if not 1 <= level <= pyramid.n_levels:
+    if not (is_int(level) and 1 <= level <= pyramid.n_levels):
         raise InputError(f"`level` must be in [1, {pyramid.n_levels}]; got {level}.")
     if pyramid.volume is None:
         raise InputError("the pyramid keeps no volume; build it with build_pyramid.")

@@ -44,8 +44,7 @@ class SegmentationParams:
     swa: SWAParams = field(default_factory=SWAParams)
 
     def __post_init__(self):
-        if not 0 < self.scale <= 1:
-            raise InputError(f"segmentation scale must be in (0, 1]; got {self.scale}.")
+        _check_scale(self.scale)
         for name in ("window", "overlap"):
             value = getattr(self, name)
             if not is_int(value) or value < 0:
@@ -56,6 +55,11 @@ class SegmentationParams:
             raise InputError(f"segmentation overlap must be in [1, window = {self.window}) "
                              f"frames (windows continue each other over the frames they "
                              f"share); got {self.overlap}.")
+
+
+def _check_scale(scale) -> None:
+    if not 0 < scale <= 1:
+        raise InputError(f"segmentation scale must be in (0, 1]; got {scale}.")
 
 
 def segmentation_params(table: dict) -> SegmentationParams:
@@ -103,6 +107,7 @@ def windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
 def downscale(video: np.ndarray, scale: float) -> tuple[np.ndarray, float, float]:
     """The (T, h, w) video the pyramid is built on (each frame resized by ``scale``) and the
     factors (sx, sy) that take video pixels to its pixels (x_small = sx · x)."""
+    _check_scale(scale)
     T, H, W = video.shape
     w, h = max(round(W * scale), 2), max(round(H * scale), 2)
     small = _resize(video, (w, h), cv2.INTER_AREA) if (w, h) != (W, H) else video

@@ -289,8 +289,9 @@ def test_labels_and_clicked_silhouette(pyramid):
     assert best > 0.95
     with pytest.raises(InputError, match="outside"):
         silhouettes(pyr, 1, [[30, 1, 0]])
-    with pytest.raises(InputError, match="level"):
-        labels(pyr, pyr.n_levels + 1)
+    for level in (pyr.n_levels + 1, -1, 1.5):
+        with pytest.raises(InputError, match="level"):
+            labels(pyr, level)
 
 
 def test_the_level_choices_check_the_clicks(pyramid):
