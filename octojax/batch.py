@@ -28,7 +28,8 @@ Every task turns on JAX's persistent compilation cache in its process first
 (:func:`worker_compilation_cache`: ``OCTOJAX_JAX_CACHE`` or ``~/.cache/octojax/jax``), so the
 processes of one machine, or of a cluster sharing a home folder, compile each size once.
 
-Resuming: a recording whose folder holds ``done.json`` is skipped (unless ``force``); the
+Resuming: a recording whose folder holds ``done.json`` for the same config (its path and, for
+markers that record it, the SHA-256 of its bytes) is skipped (unless ``force``); the
 marker is written only after every other file, and removed before a recording is (re)run, so a
 run interrupted at any point never leaves a folder that looks complete. Failures: whatever goes
 wrong in one recording (a user mistake in its config, a missing video, a bug) is recorded with
@@ -48,6 +49,7 @@ prints nothing: progress goes through callbacks.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import threading
@@ -163,6 +165,9 @@ def _read_manifest(path: Path) -> list[BatchItem]:
             if name in (".", "..") or "/" in name or "\\" in name or name.startswith("."):
                 raise InputError(f"{where}: the name {name!r} is not a plain folder name; "
                                  "give a `name` without '/', '\\' or a leading '.'.")
+            if name == SUMMARY:
+                raise InputError(f"{where}: the name {name!r} is the batch's summary file; "
+                                 "give the recording another `name`.")
             items.append(BatchItem(name, config))
     if not items:
         raise InputError(f"{path}: the manifest lists no recordings; add one line per "
@@ -218,9 +223,21 @@ def _completed(item: BatchItem, out: Path) -> BatchRecord | None:
         return None
     if not isinstance(done, dict) or done.get("status") != "ok":
         return None
+    # done for this config, as it is now (markers written before the digest: the path alone)
+    digest = _digest(item.config)
+    if done.get("config") != str(item.config) or done.get("config_sha256", digest) != digest:
+        return None
     keep = {k: done.get(k) for k in ("frames", "valid_frames", "wall_s", "track_s", "compile_s")}
     return BatchRecord(item.name, item.config, "skipped", accuracy=done.get("accuracy") or {},
                        **keep)
+
+
+def _digest(config: Path) -> str | None:
+    """The SHA-256 of a config file's bytes (None when it cannot be read)."""
+    try:
+        return hashlib.sha256(config.read_bytes()).hexdigest()
+    except OSError:
+        return None
 
 
 def _accuracy(item: BatchItem, folder: Path) -> dict[str, float]:
@@ -283,6 +300,7 @@ def _track_one(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
                              track_s=float(result.timings["total_wall_s"]),
                              compile_s=float(result.timings["total_compile_s"]))
         done = asdict(record) | {"config": str(item.config),
+                                 "config_sha256": _digest(item.config),
                                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         _write_text_atomic(folder / DONE, json.dumps(done, indent=2) + "\n")
         return record

@@ -135,8 +135,8 @@ def check_annotations(annotations, masks: np.ndarray, names, start: int = 0) -> 
         for x, y, f in np.asarray(note.clicks, float).reshape(-1, 3):
             if not (0 <= x < W and 0 <= y < H):
                 raise InputError(f"{who}: click ({x:g}, {y:g}) lies outside the {W}×{H} image.")
-            if not start <= f < start + T:
-                raise InputError(f"{who}: click frame {int(f)} lies outside the frames "
+            if not start <= np.round(f) <= start + T - 1:  # a click is in one frame
+                raise InputError(f"{who}: click frame {f:g} lies outside the frames "
                                  f"[{start}, {start + T}).")
         union = np.any(masks[v], axis=0)
         for kind in ("proximal_polygon", "distal_polygon"):

@@ -274,3 +274,31 @@ def test_slurm_cluster_writes_the_job_options():
                  "--mem="):
         assert line in script
     assert "--nthreads 1" in script  # one recording at a time per job, on all its cores
+
+
+def test_a_finished_recording_is_skipped_only_for_the_same_config(tmp_path):
+    """done.json records the config's path and digest: a manifest row pointed at another
+    config, or a config edited since, is tracked again; markers written before the digest
+    was recorded are matched by path."""
+    from octojax.batch import BatchItem, _completed, _digest
+
+    config = tmp_path / "config.toml"
+    config.write_text("[recording]\n")
+    (tmp_path / "out" / "a").mkdir(parents=True)
+    marker = {"status": "ok", "config": str(config), "config_sha256": _digest(config),
+              "frames": 4}
+    (tmp_path / "out" / "a" / DONE).write_text(json.dumps(marker))
+    item = BatchItem("a", config)
+    assert _completed(item, tmp_path / "out").status == "skipped"
+    assert _completed(BatchItem("a", tmp_path / "other.toml"), tmp_path / "out") is None
+    config.write_text("[recording]\nfps = 30.0\n")
+    assert _completed(item, tmp_path / "out") is None
+    del marker["config_sha256"]
+    (tmp_path / "out" / "a" / DONE).write_text(json.dumps(marker))
+    assert _completed(item, tmp_path / "out").status == "skipped"
+
+
+def test_a_recording_may_not_be_named_like_the_summary(tmp_path):
+    (tmp_path / "m.csv").write_text("name,config\nsummary.csv,x/config.toml\n")
+    with pytest.raises(InputError, match="summary file"):
+        find_recordings(tmp_path / "m.csv")

@@ -82,7 +82,7 @@ def read_npz(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.nda
         raise InputError(f"{path}: file not found.")
     try:
         data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise InputError(f"{path}: not a readable .npz archive ({exc}).") from None
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise InputError(f"{path}: not an .npz archive (a single .npy array?); use np.load.")

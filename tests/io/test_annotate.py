@@ -111,6 +111,13 @@ def test_bad_edits_are_refused_and_nothing_is_written(session):
         session.update(0, {"clicks": [[10.0, 10.0], [1, 2, 3]]})
     with pytest.raises(InputError, match="unknown field.*the fields are level"):
         session.update(0, {"levle": 3})
+    T = session.views[0].video.shape[0]
+    with pytest.raises(InputError, match=f"click frame {T - 0.3:g} lies outside"):
+        session.update(0, {"clicks": [[10.0, 10.0, T - 0.3]]})  # frame T, once rounded
+    a = session.views[0].start + session.views[0].clickable[0]
+    for x, y in ((float("nan"), 10.0), (10.0, float("inf")), (1000.0, 10.0)):
+        with pytest.raises(InputError, match="outside the 320×240 image"):
+            session.toggle(0, x, y, a)
     assert session.state(0) == state  # unchanged
     session.update(0, {"distal_polygon": [[10.0, 10.0], [30.0, 12.0]]})
     with pytest.raises(InputError, match="distal \\(tip\\) polygon has 2 points; draw at least 3"):

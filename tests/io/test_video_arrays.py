@@ -200,6 +200,10 @@ def test_npz_errors(tmp_path):
     bad.write_bytes(b"hello")
     with pytest.raises(InputError, match=r"bad\.npz"):
         read_npz(bad)
+    whole = write_npz(tmp_path / "whole.npz", a=np.arange(1000.0)).read_bytes()
+    bad.write_bytes(whole[: len(whole) // 2])  # a copy cut short
+    with pytest.raises(InputError, match=r"bad\.npz: not a readable"):
+        read_npz(bad)
 
 
 def test_masks_by_frame_number_and_of_one_size(tmp_path):

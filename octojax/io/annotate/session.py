@@ -391,7 +391,7 @@ class AnnotationSession:
             if not (0 <= x <= W - 1 and 0 <= y <= H - 1):
                 raise InputError(f"{view.name}: click ({x:g}, {y:g}) lies outside the {W}×{H} "
                                  "image.")
-            if not view.start <= f < view.start + T:
+            if not view.start <= np.round(f) <= view.start + T - 1:  # a click is in one frame
                 raise InputError(f"{view.name}: click frame {f:g} lies outside the frames "
                                  f"[{view.start}, {view.start + T}).")
 
@@ -408,8 +408,11 @@ class AnnotationSession:
             raise InputError(f"{view.name}: frame {frame} takes no clicks; click in frames "
                              f"{lo}–{hi - 1} (the others are segmented from another window).")
         W, H = view.size
-        point = np.array([[min(max(float(x), 0.0), W - 1), min(max(float(y), 0.0), H - 1),
-                           float(frame)]])
+        x, y = float(x), float(y)
+        if not (-1 <= x <= W and -1 <= y <= H):  # NaN fails too; the rim's pixel is clamped
+            raise InputError(f"{view.name}: click ({x:g}, {y:g}) lies outside the {W}×{H} "
+                             "image.")
+        point = np.array([[min(max(x, 0.0), W - 1), min(max(y, 0.0), H - 1), float(frame)]])
         loc = view.local(point)
         lab = view.labels(view.state.level)
         target = lab[loc[0, 2], loc[0, 1], loc[0, 0]]
