@@ -105,6 +105,8 @@ def test_bad_edits_are_refused_and_nothing_is_written(session):
         session.update(0, {"level": n + 1})
     with pytest.raises(InputError, match="level nan is out of range"):
         session.update(0, {"level": float("nan")})
+    with pytest.raises(InputError, match="level must be a number.*got '2'"):
+        session.update(0, {"level": "2"})
     with pytest.raises(InputError, match="outside the 320×240 image"):
         session.update(0, {"clicks": [[400.0, 10.0, 3]]})
     with pytest.raises(InputError, match=r"clicks must be a list of \[x, y, frame\]"):

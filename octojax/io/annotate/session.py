@@ -362,9 +362,10 @@ class AnnotationSession:
                 raise InputError(f"{view.name}: the silhouettes come from [segmentation] masks;"
                                  " there are no pyramid levels to choose.")
             level = changes["level"]
-            if (isinstance(level, bool) or not isinstance(level, int | float)
-                    or not np.isfinite(level) or level != int(level)
-                    or not 1 <= level <= view.n_levels):
+            if isinstance(level, bool) or not isinstance(level, int | float):
+                raise InputError(f"{view.name}: level must be a number, one of this view's "
+                                 f"pyramid levels 1–{view.n_levels}; got {level!r}.")
+            if not np.isfinite(level) or level != int(level) or not 1 <= level <= view.n_levels:
                 raise InputError(f"{view.name}: level {level} is out of range; this view's "
                                  f"pyramid has levels 1–{view.n_levels}.")
             new.level, new.auto = int(level), False
