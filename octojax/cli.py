@@ -206,8 +206,13 @@ def cmd_report(args) -> int:
 def cmd_export(args) -> int:
     import datetime
 
-    if args.nwb is None and args.movement is None:
-        raise InputError("say what to write: --nwb FILE.nwb and/or --movement FILE.nc")
+    from octojax.io.results import check_output_files
+
+    files = check_output_files({"--nwb": args.nwb, "--movement": args.movement,
+                                "--movement-views": args.movement_views})
+    if not files:
+        raise InputError("say what to write: --nwb FILE.nwb, --movement FILE.nc and/or "
+                         "--movement-views FILE.nc")
     start = None
     if args.session_start is not None:
         try:
@@ -221,7 +226,7 @@ def cmd_export(args) -> int:
 
         written.append(write_nwb(args.dir, args.nwb, rig=args.calibration,
                                  session_start_time=start))
-    if args.movement is not None:
+    if args.movement is not None or args.movement_views is not None:
         from octojax.io.movement import write_movement
 
         written += write_movement(args.dir, args.movement,
@@ -384,7 +389,7 @@ def cmd_evaluate(args) -> int:
     import json
 
     from octojax.io import read_npz
-    from octojax.io.results import read_result
+    from octojax.io.results import read_result, read_run
     from octojax.metrics import evaluate
 
     result = read_result(args.result)
@@ -393,8 +398,7 @@ def cmd_evaluate(args) -> int:
         report = evaluate(result, truth)
     except ValueError as e:
         raise InputError(f"{args.truth}: {e}") from None
-    run_json = args.result / "run.json"
-    names = json.loads(run_json.read_text()).get("cameras", []) if run_json.is_file() else []
+    names = read_run(args.result).get("cameras", [])
     _print_evaluation(report, names)
     path = args.result / "evaluation.json"
     path.write_text(json.dumps(report, indent=2) + "\n")
@@ -549,7 +553,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write the 3D backbones as a movement dataset, this .nc file (needs "
                          "octojax[movement])")
     ex.add_argument("--movement-views", type=Path, default=None,
-                    help="also the per-view 2D backbones as a movement dataset (.nc)")
+                    help="write the per-view 2D backbones as a movement dataset, this .nc "
+                         "file (needs octojax[movement])")
     ex.add_argument("--calibration", type=Path, default=None,
                     help="the cameras for the NWB file (default: the calibration run.json names)")
     ex.add_argument("--session-start", default=None,

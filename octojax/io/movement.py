@@ -25,7 +25,7 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.io.nwb import node_names
-from octojax.io.results import read_backbones
+from octojax.io.results import check_output_files, read_backbones
 
 _INSTALL = 'pip install "octojax[movement]"'
 
@@ -102,21 +102,25 @@ def to_movement_views(source, *, individual: str = "arm", fps: float | None = No
     return xr.concat(views, dim=xr.DataArray(list(arrays["names"]), dims="view"))
 
 
-def write_movement(source, path: str | Path, *, views_path: str | Path | None = None,
-                   individual: str = "arm", fps: float | None = None,
-                   world_unit: str = "mm") -> dict[str, Path]:
-    """Write the 3D backbone (and, with ``views_path``, the 2D backbones) as movement netCDF
-    files. Returns {"movement": path, "movement_views": views_path}."""
-    out = {"movement": Path(path)}
-    datasets = {"movement": to_movement_dataset(source, individual=individual, fps=fps,
-                                                world_unit=world_unit)}
+def write_movement(source, path: str | Path | None = None, *,
+                   views_path: str | Path | None = None, individual: str = "arm",
+                   fps: float | None = None, world_unit: str = "mm") -> dict[str, Path]:
+    """Write the 3D backbone to ``path`` and/or the 2D backbones to ``views_path`` as movement
+    netCDF files. Returns {"movement": path, "movement_views": views_path}, those given."""
+    files = check_output_files({"`path`": path, "`views_path`": views_path})
+    if not files:
+        raise InputError("write_movement: give `path` (3D backbone) and/or `views_path` (2D).")
+    datasets = {}
+    if path is not None:
+        datasets["movement"] = files["`path`"], to_movement_dataset(
+            source, individual=individual, fps=fps, world_unit=world_unit)
     if views_path is not None:
-        out["movement_views"] = Path(views_path)
-        datasets["movement_views"] = to_movement_views(source, individual=individual, fps=fps)
-    for key, ds in datasets.items():
-        out[key].parent.mkdir(parents=True, exist_ok=True)
-        ds.to_netcdf(out[key])
-    return out
+        datasets["movement_views"] = files["`views_path`"], to_movement_views(
+            source, individual=individual, fps=fps)
+    for file, ds in datasets.values():
+        file.parent.mkdir(parents=True, exist_ok=True)
+        ds.to_netcdf(file)
+    return {key: file for key, (file, _) in datasets.items()}
 
 
 def read_movement(path: str | Path):

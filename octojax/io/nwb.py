@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.io.results import read_backbones
+from octojax.io.results import check_output_files, read_backbones
 
 log = logging.getLogger(__name__)
 
@@ -84,16 +84,27 @@ def _rig_of(arrays: dict, rig):
     return None
 
 
-def _camera_arrays(rig, V: int) -> dict | None:
+def _camera_arrays(rig, names: tuple[str, ...], named: bool) -> dict | None:
+    """The rig's arrays (rig_arrays, plus R) in the result's camera order: matched by name
+    when the result names its cameras (``named``), else by position."""
     import cv2
 
+    from octojax.geometry import Rig
     from octojax.io.calibration import rig_arrays
 
     if rig is None:
         return None
-    if len(rig) != V:
-        raise InputError(f"the rig has {len(rig)} cameras but the result {V} views; give the "
-                         "calibration the result was tracked with.")
+    if len(rig) != len(names):
+        raise InputError(f"the rig has {len(rig)} cameras but the result {len(names)} views; "
+                         "give the calibration the result was tracked with.")
+    if named and rig.names != names:
+        if set(rig.names) != set(names):
+            raise InputError(f"the calibration's cameras ({', '.join(rig.names)}) are not the "
+                             f"result's ({', '.join(names)}); give the calibration the result "
+                             "was tracked with.")
+        order = [rig.names.index(n) for n in names]
+        rig = Rig.from_cameras([rig[i] for i in order], names,
+                               [rig.image_sizes[i] for i in order])
     data = rig_arrays(rig)
     data["R"] = np.stack([cv2.Rodrigues(r)[0] for r in data["rvec"]])
     return data
@@ -118,7 +129,8 @@ def write_nwb(
     path : str or Path
         The .nwb file (overwritten; parent folders created).
     rig : Rig, calibration file or None
-        The cameras' calibration; None: the calibration file in the folder's run.json.
+        The cameras' calibration; None: the calibration file in the folder's run.json. Its
+        cameras are matched to the result's by name (by position when the result has none).
     session_description, identifier, session_start_time :
         NWB file metadata; identifier defaults to a random UUID, session_start_time (the start
         of the video files, timezone-aware) to now, with a warning.
@@ -135,11 +147,12 @@ def write_nwb(
 
     import octojax
 
+    path = check_output_files({"`path`": path})["`path`"]
     arrays = read_backbones(source)
     names = arrays["names"]
     T, N = arrays["points3d"].shape[:2]
     V = len(names)
-    cams = _camera_arrays(_rig_of(arrays, rig), V)
+    cams = _camera_arrays(_rig_of(arrays, rig), names, arrays["named"])
     if session_start_time is None:
         log.warning("NWB export: session_start_time not given; using the current time.")
         session_start_time = datetime.datetime.now(datetime.UTC)
@@ -220,7 +233,6 @@ def write_nwb(
         name="video_frame", data=np.asarray(arrays["frame"], np.int64), unit="frames",
         timestamps=series3d[0], description="frame index in the video files"))
 
-    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with pynwb.NWBHDF5IO(str(path), "w") as io:
         io.write(nwb)

@@ -31,18 +31,13 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.io.arrays import read_npz, write_npz
-from octojax.io.results import read_result
+from octojax.io.results import read_result, read_run
 
 log = logging.getLogger(__name__)
 
 
 def _noop(stage: str, done: int, total: int) -> None:
     pass
-
-
-def _read_run(out: Path) -> dict:
-    path = out / "run.json"
-    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _reasons(run: dict, T: int) -> list[list[str]]:
@@ -275,7 +270,7 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     progress = _noop if progress is None else progress
     out = Path(result_dir)
     res = read_result(out)
-    run = _read_run(out)
+    run = read_run(out)
     V, T = res["points2d"].shape[:2]
     names = tuple(run.get("cameras") or (f"view{v}" for v in range(V)))
     truth_arrays = read_npz(truth, required=("backbone3d",)) if truth is not None else None

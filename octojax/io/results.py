@@ -39,6 +39,21 @@ def _versions() -> dict:
             "python": platform.python_version()}
 
 
+def _check_writable_below(out: Path, start: Path, hint: str) -> None:
+    """``start`` or its nearest existing parent must be a writable folder, so that ``out``
+    can be written there; an InputError naming ``out`` otherwise, ending "give " + ``hint``
+    (with "{}" before "folder", filled with "writable " when the folder is not)."""
+    parent = start.absolute()
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{out}: cannot be made, {parent} is not a folder; give "
+                         f"{hint.format('')}.")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{out}: cannot write results there ({parent} is not writable); "
+                         f"give {hint.format('writable ')}.")
+
+
 def check_output_folder(out_dir: str | Path) -> Path:
     """``out_dir`` checked, before any work whose results would go there: an existing folder
     or one that can be made (its nearest existing parent a writable folder); an InputError
@@ -46,15 +61,24 @@ def check_output_folder(out_dir: str | Path) -> Path:
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; give --out a folder.")
-    parent = out.absolute()
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f"{out}: cannot be made, {parent} is not a folder; give --out a "
-                         "folder.")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{out}: cannot write results there ({parent} is not writable); "
-                         "give --out a writable folder.")
+    _check_writable_below(out, out, "--out a {}folder")
+    return out
+
+
+def check_output_files(paths: dict[str, str | Path | None]) -> dict[str, Path]:
+    """Output files ({option: path}; None ones skipped) checked before any work: none a
+    folder, each in a folder that exists or can be made, no two the same file. Returns
+    {option: Path}; nothing is created."""
+    out = {k: Path(p) for k, p in paths.items() if p is not None}
+    seen = {}
+    for option, path in out.items():
+        if path.is_dir():
+            raise InputError(f"{path}: is a folder; give {option} a file path.")
+        _check_writable_below(path, path.parent, f"{option} a file in a {{}}folder")
+        same = seen.setdefault(path.resolve(), option)
+        if same != option:
+            raise InputError(f"{same} and {option} name the same file {path}; give each its "
+                             "own file.")
     return out
 
 
@@ -80,6 +104,7 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
             P = result.points3d[t]
             seg = np.linalg.norm(np.diff(P, axis=0), axis=-1)
             s = np.concatenate([[0.0], np.cumsum(seg)])
+            s = np.where(np.isfinite(P).all(axis=-1), s, np.nan)
             for k in range(P.shape[0]):
                 w.writerow([int(result.frame[t]), f"{result.time[t]:.6f}", f"{s[k]:.4f}",
                             *(f"{c:.4f}" for c in P[k]), int(result.valid3d[t, k]),
@@ -101,17 +126,62 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
     return files
 
 
+# read_result's names of the backbone arrays: (file, array in it, shape)
+_BACKBONES = {
+    "points3d": ("backbone3d.npz", "points", "(T, N, 3)"),
+    "valid3d": ("backbone3d.npz", "valid", "(T, N)"),
+    "reprojection_error": ("backbone3d.npz", "reprojection_error", "(T, N)"),
+    "time": ("backbone3d.npz", "time", "(T,)"), "frame": ("backbone3d.npz", "frame", "(T,)"),
+    "flags3d": ("backbone3d.npz", "flags", "(T,)"),
+    "points2d": ("backbone2d.npz", "points", "(V, T, N, 2)"),
+    "valid2d": ("backbone2d.npz", "valid", "(V, T, N)"),
+    "flags2d": ("backbone2d.npz", "flags", "(V, T)"),
+}
+
+
 def _read_backbone_files(out: Path) -> dict[str, np.ndarray]:
     """backbone3d.npz and backbone2d.npz of a result folder, under read_result's names."""
     if not (out / "backbone3d.npz").is_file():
         raise InputError(f"{out}: no backbone3d.npz here; is this an `octojax track --out` "
                          "folder?")
-    b3 = read_npz(out / "backbone3d.npz", required=("points", "valid", "time", "frame"))
-    b2 = read_npz(out / "backbone2d.npz", required=("points", "valid"))
-    return {"points3d": b3["points"], "valid3d": b3["valid"],
-            "reprojection_error": b3.get("reprojection_error"), "time": b3["time"],
-            "frame": b3["frame"], "flags3d": b3.get("flags"), "points2d": b2["points"],
-            "valid2d": b2["valid"], "flags2d": b2.get("flags")}
+    files = {"backbone3d.npz": read_npz(out / "backbone3d.npz",
+                                        required=("points", "valid", "time", "frame")),
+             "backbone2d.npz": read_npz(out / "backbone2d.npz", required=("points", "valid"))}
+    return {key: files[file].get(name) for key, (file, name, _) in _BACKBONES.items()}
+
+
+def read_run(out_dir: str | Path) -> dict:
+    """A result folder's run.json as a dict ({} when absent); an InputError naming it when it
+    is not a JSON object with an object ``config`` and a list ``cameras``."""
+    path = Path(out_dir) / "run.json"
+    if not path.is_file():
+        return {}
+    try:
+        run = json.loads(path.read_text())
+    except (OSError, ValueError) as e:  # ValueError: bad JSON or UTF-8
+        raise InputError(f"{path}: not a readable run.json ({e}); run octojax track again or "
+                         "delete it.") from None
+    if not (isinstance(run, dict) and isinstance(run.get("config", {}), dict)
+            and isinstance(run.get("cameras", []), list)):
+        raise InputError(f"{path}: not a run.json (a JSON object with a config object and a "
+                         "cameras list); run octojax track again or delete it.")
+    return run
+
+
+def _check_shapes(arrays: dict[str, np.ndarray], folder: Path | None) -> None:
+    """Every array's shape against the points' (V, T, N); an InputError naming the file and
+    array (the key for a result given in memory) that does not fit."""
+    shape3, shape2 = arrays["points3d"].shape, arrays["points2d"].shape
+    T, N = shape3[:2] if len(shape3) == 3 else (-1, -1)
+    sizes = {"T": T, "N": N, "V": shape2[0] if shape2 else -1, "3": 3, "2": 2}
+    for key, (file, name, dims) in _BACKBONES.items():
+        want = tuple(sizes[d] for d in dims if d.isalnum())
+        if key in arrays and arrays[key].shape != want:
+            where = f"{folder / file}: {name}" if folder is not None else key
+            fits = "" if key == "points3d" else (
+                f" = {want} (the points' T = {T}, N = {N}, V = {sizes['V']})")
+            raise InputError(f"{where} has shape {arrays[key].shape}, not {dims}{fits}; the "
+                             "result's arrays do not fit together, run octojax track again.")
 
 
 def read_result(out_dir: str | Path) -> dict[str, np.ndarray]:
@@ -130,14 +200,15 @@ def read_backbones(source) -> dict:
     :class:`~octojax.pipeline.Result`, or the dict :func:`read_result` gives. Returns numpy
     arrays points3d (T, N, 3) world units, valid3d (T, N), reprojection_error (T, N) px,
     time (T,) s, frame (T,), points2d (V, T, N, 2) px, valid2d (V, T, N), plus ``names``
-    (V camera names, calibration order) and ``run`` (run.json as a dict; {} when absent).
+    (V camera names, calibration order; "cam0"… when the result has none, then ``named`` is
+    False) and ``run`` (run.json as a dict; {} when absent).
     """
     keys = ("points3d", "valid3d", "reprojection_error", "time", "frame", "points2d", "valid2d")
+    folder = None
     if isinstance(source, str | Path):
-        out = Path(source)
-        arrays = _read_backbone_files(out)
-        run_path = out / "run.json"
-        run = json.loads(run_path.read_text()) if run_path.is_file() else {}
+        folder = Path(source)
+        arrays = _read_backbone_files(folder)
+        run = read_run(folder)
         names = run.get("cameras")
     elif isinstance(source, dict):
         arrays, names, run = dict(source), source.get("names"), source.get("run", {})
@@ -150,13 +221,13 @@ def read_backbones(source) -> dict:
     missing = [k for k in keys if k != "reprojection_error" and arrays.get(k) is None]
     if missing:
         raise InputError(f"the result lacks {', '.join(missing)}.")
+    _check_shapes({k: np.asarray(a) for k, a in arrays.items()
+                   if k in _BACKBONES and a is not None}, folder)
     out = {k: np.asarray(arrays[k]) for k in keys if arrays.get(k) is not None}
     T, N = out["points3d"].shape[:2]
     V = out["points2d"].shape[0]
-    if out["points3d"].shape != (T, N, 3) or out["points2d"].shape[1:] != (T, N, 2):
-        raise InputError(f"points3d {out['points3d'].shape} and points2d "
-                         f"{out['points2d'].shape} do not fit (T, N, 3) and (V, T, N, 2).")
     out.setdefault("reprojection_error", np.full((T, N), np.nan))
+    out["named"] = names is not None
     names = tuple(f"cam{v}" for v in range(V)) if names is None else tuple(map(str, names))
     if len(names) != V:
         raise InputError(f"{len(names)} camera names for {V} views in the result.")

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import csv
+import dataclasses
 import datetime
 import logging
+import re
+import shutil
 import sys
 
 import cv2
@@ -13,7 +17,7 @@ import pytest
 
 from octojax.errors import InputError
 from octojax.geometry import Camera, Rig
-from octojax.io import write_calibration
+from octojax.io import read_npz, write_calibration, write_npz
 from octojax.io.results import write_result
 from octojax.pipeline import Result
 
@@ -298,4 +302,123 @@ def test_export_command(result_dir, result, tmp_path, capsys):
     np.testing.assert_array_equal(ds.position.sel(individuals="arm").transpose(
         "time", "keypoints", "space").values, expected(result.points3d, result.valid3d))
     assert main(["export", str(result_dir)]) == 2  # nothing asked for: one message
-    assert "--nwb" in capsys.readouterr().err
+    assert "--movement-views" in capsys.readouterr().err
+
+
+def swapped(rig, names=NAMES[::-1]) -> Rig:
+    """``rig`` with its cameras in the other order, named ``names``."""
+    return Rig.from_cameras([rig[1], rig[0]], names, SIZES[::-1])
+
+
+def test_nwb_matches_calibration_cameras_by_name(tmp_path, result_dir, rig):
+    from octojax.io.results import read_result
+
+    calib = write_calibration(swapped(rig), tmp_path / "swapped.toml")
+    got = read_nwb(write_nwb(result_dir, tmp_path / "a.nwb", rig=calib,
+                             session_start_time=START_TIME))
+    assert got["names"] == list(NAMES)
+    np.testing.assert_array_equal(got["K"], np.asarray(rig.cameras.K))
+    np.testing.assert_array_equal(got["t"], np.asarray(rig.cameras.translation))
+    np.testing.assert_array_equal(got["image_sizes"], SIZES)
+    # a result without camera names: the rig's cameras are taken in order
+    got = read_nwb(write_nwb(read_result(result_dir), tmp_path / "b.nwb", rig=swapped(rig),
+                             session_start_time=START_TIME))
+    np.testing.assert_array_equal(got["K"], np.asarray(rig.cameras.K)[::-1])
+    with pytest.raises(InputError, match=r"cameras \(left, side\) are not the result's "
+                                         r"\(top, left\)"):
+        write_nwb(result_dir, tmp_path / "c.nwb", rig=swapped(rig, ("left", "side")),
+                  session_start_time=START_TIME)
+    assert not (tmp_path / "c.nwb").exists()
+
+
+@pytest.mark.parametrize("nwb", [False, True])
+def test_export_movement_views_alone(result_dir, result, tmp_path, capsys, nwb):
+    from octojax.cli import main
+
+    args = ["--nwb", str(tmp_path / "a.nwb"), "--session-start", START_TIME.isoformat()]
+    assert main(["export", str(result_dir), "--movement-views", str(tmp_path / "v.nc"),
+                 *(args if nwb else [])]) == 0
+    assert capsys.readouterr().out.count("\n  ") == 1 + nwb  # the files written
+    views = read_movement(tmp_path / "v.nc")
+    np.testing.assert_array_equal(views.position.sel(view="left", individuals="arm").transpose(
+        "time", "keypoints", "space").values, expected(result.points2d[1], result.valid2d[1]))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.nwb"] * nwb + ["v.nc"]
+
+
+@pytest.mark.parametrize("outputs, message", [
+    (["--movement", "x.nc", "--movement-views", "sub/../x.nc"],
+     "--movement and --movement-views name the same file"),
+    (["--nwb", "x.nwb", "--movement", "x.nwb"], "--nwb and --movement name the same file"),
+    (["--nwb", "x.nwb", "--movement", "folder"], r"folder: is a folder; give --movement a file"),
+    (["--nwb", "folder", "--movement", "x.nc"], r"folder: is a folder; give --nwb a file"),
+    (["--movement-views", "file.txt/v.nc"], r"file.txt is not a folder; give --movement-views"),
+])
+def test_export_refuses_bad_outputs_before_writing(result_dir, tmp_path, capsys, monkeypatch,
+                                                   outputs, message):
+    from octojax.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "file.txt").write_text("")
+    assert main(["export", str(result_dir), *outputs]) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err) and err.count("error") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt", "folder"]
+
+
+def test_library_writers_refuse_bad_outputs(result, tmp_path):
+    with pytest.raises(InputError, match="is a folder; give `path` a file"):
+        write_nwb(result, tmp_path, session_start_time=START_TIME)
+    with pytest.raises(InputError, match="`path` and `views_path` name the same file"):
+        write_movement(result, tmp_path / "x.nc", views_path=tmp_path / "x.nc")
+    with pytest.raises(InputError, match="give `path`"):
+        write_movement(result)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture
+def result_copy(result_dir, tmp_path):
+    return shutil.copytree(result_dir, tmp_path / "copy")
+
+
+@pytest.mark.parametrize("text", ['{"config": ', "[1, 2]", '{"config": [1]}',
+                                  '{"cameras": "top"}', "\xff"])
+def test_corrupt_run_json(result_copy, text):
+    from octojax.io.results import read_backbones
+
+    (result_copy / "run.json").write_bytes(text.encode("latin-1"))
+    with pytest.raises(InputError, match=r"copy/run.json: not a (readable )?run.json"):
+        read_backbones(result_copy)
+
+
+@pytest.mark.parametrize("file, name, cut", [
+    ("backbone3d.npz", "frame", np.s_[:3]), ("backbone3d.npz", "time", np.s_[:3]),
+    ("backbone3d.npz", "reprojection_error", np.s_[:3]), ("backbone3d.npz", "valid", np.s_[:, :3]),
+    ("backbone3d.npz", "flags", np.s_[:1]), ("backbone3d.npz", "points", np.s_[..., 0]),
+    ("backbone2d.npz", "valid", np.s_[:, :3]), ("backbone2d.npz", "flags", np.s_[:1]),
+])
+def test_read_backbones_checks_every_shape(result_copy, file, name, cut):
+    from octojax.io.results import read_backbones
+
+    arrays = read_npz(result_copy / file)
+    arrays[name] = arrays[name][cut]
+    write_npz(result_copy / file, **arrays)
+    with pytest.raises(InputError, match=re.escape(f"{file}: {name} has shape "
+                                                   f"{arrays[name].shape}, not (")):
+        read_backbones(result_copy)
+
+
+def test_read_backbones_checks_result_shapes(result):
+    from octojax.io.results import read_backbones
+
+    with pytest.raises(InputError, match=r"^frame has shape \(3,\), not \(T,\) = \(5,\)"):
+        read_backbones(dataclasses.replace(result, frame=result.frame[:3]))
+
+
+def test_csv_arc_length_nan_where_point_is_not(result_dir, result):
+    with (result_dir / "backbone3d.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    s = np.array([float(r["s"]) for r in rows]).reshape(T, N)
+    finite = np.isfinite(result.points3d).all(axis=-1)
+    np.testing.assert_array_equal(np.isfinite(s), finite)
+    assert s[0, 0] == 0.0
