@@ -342,10 +342,19 @@ def reconstruct(
     return _reconstruct(rig, curves, valid, traced_floats(params))
 
 
+def undistorted_curves(rig: Rig, curves, valid):
+    """2D backbones (V, T, N, 2) in distorted pixels → undistorted pixels (0 where not valid),
+    and their validity (V, T, N): ``valid`` less the points the lens model cannot undistort
+    (beyond a fold of the distortion: NaN from ``Camera.undistort_points``)."""
+    x = jnp.where(valid[..., None], curves, 0.0)
+    x = jnp.moveaxis(rig.undistort_points(jnp.moveaxis(x, 0, -2)), -2, 0)
+    valid = valid & jnp.all(jnp.isfinite(x), axis=-1)
+    return jnp.where(valid[..., None], x, 0.0), valid
+
+
 @eqx.filter_jit
 def _reconstruct(rig, curves, valid, params):
-    x = jnp.where(valid[..., None], curves, 0.0)
-    x = jnp.moveaxis(rig.undistort_points(jnp.moveaxis(x, 0, -2)), -2, 0)  # (V, T, N, 2)
+    x, valid = undistorted_curves(rig, curves, valid)  # (V, T, N, 2)
     P = rig.P
     return jax.vmap(lambda c, ok: _reconstruct_frame(P, c, ok, params),
                     in_axes=(1, 1))(x, valid)

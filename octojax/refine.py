@@ -52,7 +52,13 @@ from octojax.errors import InputError
 from octojax.geometry import Rig, project, refine_calibration, triangulate
 from octojax.geometry.refine import Loss, robust_weights
 from octojax.params import traced_floats
-from octojax.reconstruct import ReconstructionParams, _curve_distances, _reconstruct, reconstruct
+from octojax.reconstruct import (
+    ReconstructionParams,
+    _curve_distances,
+    _reconstruct,
+    reconstruct,
+    undistorted_curves,
+)
 from octojax.skeleton.curve import resample_by_arc_length
 
 Method = Literal["reconstruction", "curves"]
@@ -104,7 +110,7 @@ def _residuals_of(rig, X, curves, valid):
     frames."""
     frame_ok = jnp.all(jnp.isfinite(X), axis=(-2, -1))
     X = jnp.where(frame_ok[:, None, None], X, 0.0)
-    und = _undistorted(rig, curves, valid)  # (V, T, N, 2)
+    und, valid = undistorted_curves(rig, curves, valid)  # (V, T, N, 2)
     P = rig.P
     d = jax.vmap(lambda Xt, c, ok: _curve_distances(P, Xt, c, ok), in_axes=(0, 1, 1))(
         X, und, valid)  # (T, V, n)
@@ -123,12 +129,6 @@ def _residuals_of(rig, X, curves, valid):
     ok = two[None, :, None, None] & view_ok[:, :, None, None]
     ends = jnp.where(ok, proj - ends_2d, 0.0)
     return BackboneResiduals(d, ends, frame_ok)
-
-
-def _undistorted(rig: Rig, curves, valid):
-    """The 2D backbones (V, T, N, 2) in the rig's undistorted pixels (0 where not valid)."""
-    x = jnp.where(valid[..., None], curves, 0.0)
-    return jnp.moveaxis(rig.undistort_points(jnp.moveaxis(x, 0, -2)), -2, 0)
 
 
 def _ends_2d(und, valid):
@@ -249,15 +249,15 @@ class _CurveFit(_Fit):
         rig = Rig(cams, self.names, self.image_sizes)
         T = self.frame_ok.shape[0]
         X = points.reshape(T, -1, 3)
-        und = _undistorted(rig, self.curves, self.valid)
+        und, valid = undistorted_curves(rig, self.curves, self.valid)
         P = rig.P
-        view_ok = jnp.any(self.valid, axis=-1)  # (V, T)
+        view_ok = jnp.any(valid, axis=-1)  # (V, T)
         use = self.frame_ok[None] & view_ok  # (V, T)
         d = jax.vmap(lambda Xt, c, ok: _curve_distances(P, Xt, c, ok), in_axes=(0, 1, 1))(
-            X, und, self.valid)  # (T, V, K)
+            X, und, valid)  # (T, V, K)
         d = jnp.where(use.T[..., None], d, 0.0)
         proj = jax.vmap(lambda p: project(p, X[:, jnp.array([0, -1])]))(P)  # (V, T, 2, 2)
-        ends = jnp.where(use[..., None, None], proj - _ends_2d(und, self.valid), 0.0)
+        ends = jnp.where(use[..., None, None], proj - _ends_2d(und, valid), 0.0)
         seg = jnp.sqrt(jnp.sum(jnp.diff(X, axis=1) ** 2, -1) + 1e-24)  # (T, K − 1)
         spacing = jnp.diff(seg, axis=1) / jnp.mean(seg, axis=1, keepdims=True)
         spacing = jnp.where(self.frame_ok[:, None], spacing, 0.0)

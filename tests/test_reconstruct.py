@@ -168,3 +168,18 @@ def test_nearest_points_on_a_polyline():
     np.testing.assert_allclose(near, [[3, 0], [10, 4], [0, 0], [9, 0]], atol=1e-12)
     np.testing.assert_allclose(curve_distances(pts, L), np.linalg.norm(pts - near, axis=1))
 
+
+
+def test_points_beyond_the_lens_fold_are_left_out_not_nan():
+    """A strong barrel lens has no preimage for the image's corner: undistortion gives NaN
+    there, and the curves' validity drops that point instead of passing the NaN on."""
+    from octojax.geometry import Camera, Rig
+    from octojax.reconstruct import undistorted_curves
+
+    cam = Camera([500.0, 500.0], [320.0, 240.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0],
+                 distortion=[-0.3, 0.0, 0.0, 0.0, 0.0])
+    rig = Rig.from_cameras([cam, cam])
+    curves = jnp.broadcast_to(jnp.array([[639.0, 479.0], [500.0, 400.0]]), (2, 1, 2, 2))
+    x, valid = undistorted_curves(rig, curves, jnp.ones((2, 1, 2), bool))
+    assert np.asarray(valid).tolist() == [[[False, True]]] * 2
+    assert np.all(np.isfinite(np.asarray(x))) and np.all(np.asarray(x)[:, :, 0] == 0)

@@ -21,9 +21,11 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from octojax.geometry._checks import check_trailing_shape
+from octojax.errors import InputError
+from octojax.geometry._checks import check_finite, check_trailing_shape, is_concrete
 
 _TINY = 1e-12
 
@@ -136,7 +138,9 @@ def undistort_normalized(points_distorted: Float[Array, "... 2"], distortion, nu
     """Invert :func:`distort` by Newton's method (``num_iter`` fixed steps; differentiable).
 
     Converges quadratically inside the region where the model is monotone (the image for any
-    physically sensible lens). Returns ideal normalized points (..., 2).
+    physically sensible lens). Returns ideal normalized points (..., 2); NaN where Newton did
+    not converge (``|distort(p) − q| > tol·(1 + |q|)``, tol = max(1e-6, 100 ε)), e.g. beyond
+    the fold of a strongly barrel-distorting model, where a point has no preimage.
     """
     q = jnp.asarray(points_distorted)
 
@@ -156,7 +160,12 @@ def undistort_normalized(points_distorted: Float[Array, "... 2"], distortion, nu
         dy = (-c * r[..., 0] + a * r[..., 1]) / det
         return p - jnp.stack([dx, dy], axis=-1)
 
-    return jax.lax.fori_loop(0, num_iter, step, q)
+    p = jax.lax.fori_loop(0, num_iter, step, q)
+    # the where is on the output only: converged points keep their gradient, and the flag
+    # (a comparison) has none
+    tol = max(1e-6, 100 * float(jnp.finfo(p.dtype).eps))
+    miss = jnp.linalg.norm(f(p) - q, axis=-1) > tol * (1.0 + jnp.linalg.norm(q, axis=-1))
+    return jnp.where(miss[..., None], jnp.nan, p)
 
 
 # ------------------------------------------------------------------ projection matrices
@@ -247,6 +256,22 @@ def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)):
     return R, -R @ centre
 
 
+def check_projection(name: str, P) -> None:
+    """Require shape (..., 3, 4); on concrete input also finite values and rank-3 ``P[:, :3]``."""
+    check_trailing_shape(name, P, (3, 4))
+    if not is_concrete(P):
+        return
+    check_finite(name, P)
+    rank = np.linalg.matrix_rank(np.asarray(P, float)[..., :3])
+    if np.any(rank < 3):
+        bad = np.argwhere(np.reshape(rank, -1) < 3)[:, 0].tolist()
+        which = "" if np.ndim(rank) == 0 else f" (matrices {bad} of the batch)"
+        raise InputError(
+            f"`{name}`: P[:, :3] is singular{which}: not a finite pinhole camera (an affine or"
+            " degenerate projection); give 3×4 matrices whose left 3×3 block is invertible."
+        )
+
+
 # ----------------------------------------------------------------------------- Camera
 class Camera(eqx.Module):
     """A pinhole camera with OpenCV lens distortion, as a PyTree of arrays.
@@ -304,7 +329,7 @@ class Camera(eqx.Module):
     @classmethod
     def from_projection(cls, P) -> Camera:
         """From a projection matrix (3, 4); distortion is zero. Exact: ``cam.P ∝ P``."""
-        check_trailing_shape("P", P, (3, 4))
+        check_projection("P", P)
         return cls.from_krt(*decompose_projection(jnp.asarray(P)))
 
     @property

@@ -127,8 +127,10 @@ def calibrate_checkerboard(
         )
     if len(board) != 2 or min(board) < 2:
         raise InputError(f"`board` must be (columns, rows) of inner corners ≥ 2; got {board}.")
-    if not square_size > 0:
-        raise InputError(f"`square_size` must be positive; got {square_size}.")
+    if not (np.isfinite(square_size) and square_size > 0):
+        raise InputError(
+            f"`square_size` must be a positive finite length (world units); got {square_size}."
+        )
     obj = board_points(board, square_size).astype(np.float32)
     found = np.zeros((V, n_img.pop()), dtype=bool)
     corners: list[list[np.ndarray | None]] = []

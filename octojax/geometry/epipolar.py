@@ -18,8 +18,9 @@ _TINY = 1e-30
 
 
 def _unit_frobenius(P):
-    n = jnp.sqrt(jnp.sum(P * P, axis=(-2, -1), keepdims=True))
-    return P / jnp.where(n < _TINY, 1.0, n)
+    # guarded before the sqrt, so that P = 0 (e.g. F of identical cameras) has a finite gradient
+    n2 = jnp.sum(P * P, axis=(-2, -1), keepdims=True)
+    return P / jnp.sqrt(jnp.where(n2 < _TINY, 1.0, n2))
 
 
 @jax.jit

@@ -30,7 +30,7 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Bool, Float, Int
 
 from octojax.errors import InputError
-from octojax.geometry._checks import check_finite, check_trailing_shape
+from octojax.geometry._checks import check_finite, check_trailing_shape, is_concrete
 from octojax.geometry.camera import Camera, rotation_matrix
 from octojax.geometry.dlt import calibrate_dlt
 
@@ -133,7 +133,8 @@ def fit_camera(
     DLT (:func:`calibrate_dlt`), RQ decomposition, then Levenberg–Marquardt on the pixel
     reprojection error over focal lengths, principal point, pose and the chosen distortion
     terms: ``"none"``, ``"radial"`` (k1, k2), ``"radial3"`` (k1, k2, k3) or ``"full"``
-    (k1, k2, p1, p2, k3). ``fix_skew`` holds the skew at 0 (OpenCV's model).
+    (k1, k2, p1, p2, k3). ``fix_skew`` holds the skew at 0 (OpenCV's model). ``throw``: raise
+    :class:`InputError` when LM does not converge; with False inspect ``result``.
     """
     _distortion_mask(distortion)
     P = calibrate_dlt(points_world, points_image)
@@ -141,11 +142,27 @@ def fit_camera(
     cam0 = Camera.from_projection(P)
     if fix_skew:
         cam0 = eqx.tree_at(lambda c: c.skew, cam0, jnp.zeros_like(cam0.skew))
-    return _fit_camera(cam0, X, x, distortion, fix_skew, max_steps, rtol, atol, throw)
+    fit = _fit_camera(cam0, X, x, distortion, fix_skew, max_steps, rtol, atol)
+    if throw:
+        _check_converged(fit.result, "fit_camera", fit.rms)
+    return fit
+
+
+def _check_converged(result, what: str, rms, hint: str = "") -> None:
+    """Raise :class:`InputError` on the host when a (concrete) solver result is a failure."""
+    ok = result == optx.RESULTS.successful
+    if is_concrete(ok) and not bool(ok):
+        raise InputError(
+            f"{what}: Levenberg–Marquardt did not converge ({optx.RESULTS[result]}; RMS"
+            f" {np.round(np.asarray(rms, float), 3).tolist()} px{hint}). Check that the rows of"
+            " `points_image` match the rows of `points_world` (the same point order in every"
+            " camera), that the points are neither collinear nor nearly flat, and that the"
+            " initial cameras are roughly right."
+        )
 
 
 @eqx.filter_jit
-def _fit_camera(cam0, X, x, distortion, fix_skew, max_steps, rtol, atol, throw):
+def _fit_camera(cam0, X, x, distortion, fix_skew, max_steps, rtol, atol):
     mask = _distortion_mask(distortion)
     scene = jnp.linalg.norm(cam0.translation) + jnp.std(X)
     scales = _scales(cam0, scene)
@@ -159,7 +176,7 @@ def _fit_camera(cam0, X, x, distortion, fix_skew, max_steps, rtol, atol, throw):
 
     sol = optx.least_squares(
         residuals, optx.LevenbergMarquardt(rtol=rtol, atol=atol), y0,
-        max_steps=max_steps, throw=throw,
+        max_steps=max_steps, throw=False,
     )
     cam = _apply(cam0, sol.value, scales, mask)
     r = cam.project(X) - x
@@ -171,7 +188,8 @@ class BundleAdjustment(eqx.Module):
     """Result of :func:`refine_calibration`.
 
     ``cameras``: refined, batched (V, …); ``points_world`` (M, 3); ``rms`` (V,): RMS
-    reprojection error per camera over its visible observations (pixels, no robust weight);
+    reprojection error per camera over its visible observations (pixels, no robust weight;
+    NaN for a camera with none);
     ``residuals`` (V, M, 2), zero where not visible; ``num_steps``; ``result``.
     """
 
@@ -233,7 +251,7 @@ def refine_calibration(
         traced, and a second call with the same shapes reuses the compiled fit); a closure
         over arrays bakes them in as constants and recompiles on every call.
     throw : bool
-        Raise when the solver fails; with False inspect ``result``.
+        Raise :class:`InputError` when the solver fails; with False inspect ``result``.
     jacobian_scaling : bool
         Rescale every parameter by its column norm of the initial Jacobian (Marquardt's
         scaling, fixed at the start; one more Jacobian in the compiled fit). Much faster
@@ -273,11 +291,23 @@ def refine_calibration(
     vis = jnp.all(jnp.isfinite(x), axis=-1) if visible is None else jnp.asarray(visible, bool)
     if vis.shape != x.shape[:2]:
         raise InputError(f"`visible` must have shape {x.shape[:2]}; got {vis.shape}.")
-    return _bundle_adjust(
+    if visible is not None and is_concrete(x) and is_concrete(vis):
+        bad = np.argwhere(np.asarray(vis) & ~np.all(np.isfinite(np.asarray(x)), axis=-1))
+        if bad.size:
+            v, m = bad[0]
+            raise InputError(
+                f"`points_image` has {len(bad)} NaN/inf observation(s) where `visible` is True"
+                f" (first: camera {v}, point {m}); set `visible` False there, or fix the points."
+            )
+    ba = _bundle_adjust(
         cameras, jnp.where(vis[..., None], x, 0.0), jnp.asarray(points_world), vis,
         refine_points, refine_intrinsics, distortion, loss, loss_scale, extra_residuals,
-        max_steps, rtol, atol, throw, jacobian_scaling, hold_gauge,
+        max_steps, rtol, atol, jacobian_scaling, hold_gauge,
     )
+    if throw:
+        _check_converged(ba.result, "refine_calibration", ba.rms,
+                         " per camera: the largest points to the camera at fault")
+    return ba
 
 
 def _value_and_jacobian(fn, z):
@@ -309,7 +339,7 @@ def _with_jacobian(fn):
 
 @eqx.filter_jit
 def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distortion, loss,
-                   loss_scale, extra_residuals, max_steps, rtol, atol, throw, jacobian_scaling,
+                   loss_scale, extra_residuals, max_steps, rtol, atol, jacobian_scaling,
                    hold_gauge):
     mask = _distortion_mask(distortion)
     scene = jnp.mean(jnp.linalg.norm(cams0.translation, axis=-1))
@@ -372,10 +402,11 @@ def _bundle_adjust(cams0, x, X0, vis, refine_points, refine_intrinsics, distorti
     sol = optx.least_squares(
         _with_jacobian(lambda z: flat_residuals(D * z)),
         optx.LevenbergMarquardt(rtol=rtol, atol=atol), jnp.zeros_like(flat0),
-        max_steps=max_steps, throw=throw)
+        max_steps=max_steps, throw=False)
     value = unravel(D * sol.value)
     cams, X = build(value)
     r = reprojection(cams, X)
-    n_vis = jnp.maximum(jnp.sum(vis, axis=1), 1)  # (an empty sum is 0: rms 0 without points)
-    rms = jnp.sqrt(jnp.sum(r * r, axis=(1, 2)) / n_vis)
+    n_vis = jnp.sum(vis, axis=1)
+    rms = jnp.where(n_vis > 0, jnp.sqrt(jnp.sum(r * r, axis=(1, 2)) / jnp.maximum(n_vis, 1)),
+                    jnp.nan)
     return BundleAdjustment(cams, X, rms, r, sol.stats["num_steps"], sol.result)

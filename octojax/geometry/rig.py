@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -9,7 +12,23 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from octojax.errors import InputError
-from octojax.geometry.camera import Camera
+from octojax.geometry.camera import Camera, check_projection
+
+
+def _image_size(size) -> tuple[int, int] | None:
+    """None, or (width, height) as two positive integers (integral floats accepted)."""
+    if size is None:
+        return None
+    vals = tuple(size) if np.ndim(size) == 1 else ()
+    if len(vals) != 2 or not all(
+        isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+        and v == int(v) and v > 0 for v in vals
+    ):
+        raise InputError(
+            "Rig `image_sizes`: each must be None (unknown) or (width, height) in pixels, two"
+            f" positive integers; got {size!r}."
+        )
+    return int(vals[0]), int(vals[1])
 
 
 class Rig(eqx.Module):
@@ -31,9 +50,7 @@ class Rig(eqx.Module):
                 f" for a list); got focal of shape {np.shape(cameras.focal)}."
             )
         names = tuple(f"cam{i}" for i in range(V)) if names is None else tuple(map(str, names))
-        sizes = (None,) * V if image_sizes is None else tuple(
-            None if s is None else (int(s[0]), int(s[1])) for s in image_sizes
-        )
+        sizes = (None,) * V if image_sizes is None else tuple(map(_image_size, image_sizes))
         if len(names) != V or len(sizes) != V:
             raise InputError(
                 f"Rig has {V} cameras but {len(names)} names and {len(sizes)} image sizes."
@@ -55,6 +72,7 @@ class Rig(eqx.Module):
         """From projection matrices (V, 3, 4); distortion zero."""
         if np.ndim(P) != 3 or np.shape(P)[1:] != (3, 4):
             raise InputError(f"`P` must have shape (V, 3, 4); got {np.shape(P)}.")
+        check_projection("P", P)
         return cls(jax.vmap(Camera.from_projection)(jnp.asarray(P)), names, image_sizes)
 
     def __len__(self) -> int:

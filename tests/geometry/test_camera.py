@@ -14,6 +14,7 @@ from octojax.geometry import (
     compose_projection,
     decompose_projection,
     depth,
+    distort,
     normalize_projection,
     project,
     rotation_matrix,
@@ -144,3 +145,35 @@ def test_bad_input_messages():
         Camera.from_projection(np.eye(3))
     with pytest.raises(InputError, match="names"):
         Rig.from_cameras([Camera([1.0, 1.0], [0, 0], [0, 0, 0], [0, 0, 1])], names=["a", "b"])
+
+    P = np.array([[900.0, 0, 320, 0], [0, 900, 240, 0], [0, 0, 0, 1]])  # affine: singular
+    with pytest.raises(InputError, match="singular"):
+        Camera.from_projection(P)
+    with pytest.raises(InputError, match=r"singular \(matrices \[1\]"):
+        Rig.from_projections(np.stack([np.eye(3, 4), P]))
+    with pytest.raises(InputError, match="NaN"):
+        Camera.from_projection(np.full((3, 4), np.nan))
+    jax.jit(Camera.from_projection)(P)  # traced input is not checked
+    cam = Camera([1.0, 1.0], [0, 0], [0, 0, 0], [0, 0, 1])
+    for size in [(0, 480), (640.5, 480), (np.inf, 480), (640,), "640x480", (True, 480)]:
+        with pytest.raises(InputError, match="image_sizes"):
+            Rig.from_cameras([cam], image_sizes=[size])
+    assert Rig.from_cameras([cam], image_sizes=[(640.0, np.int64(480))]).image_sizes == (
+        (640, 480),)
+
+
+def test_undistort_flags_points_without_preimage_as_nan():
+    # k1 = -0.3 folds inside a 640x480 image: the corner has no preimage
+    cam = Camera([500.0, 500.0], [320.0, 240.0], [0, 0, 0], [0, 0, 1.0],
+                 distortion=[-0.3, 0, 0, 0, 0])
+    q = jnp.array([[639.0, 479.0], [500.0, 400.0]])
+    u = np.asarray(cam.undistort_points(q))
+    assert np.all(np.isnan(u[0]))
+    back = cam.normalized_to_pixels(distort(cam.pixels_to_normalized(u[1]), cam.distortion))
+    np.testing.assert_allclose(back, q[1], atol=1e-9)
+    g = jax.grad(lambda x: jnp.nansum(cam.undistort_points(x)))(q)
+    assert np.all(np.isfinite(g)) and np.all(g[0] == 0) and np.any(g[1] != 0)
+    # the gradient at converged points is the one without the flag (inverse Jacobian)
+    J = jax.jacfwd(lambda p: cam.normalized_to_pixels(
+        distort(cam.pixels_to_normalized(p), cam.distortion)))(jnp.asarray(u[1]))
+    np.testing.assert_allclose(g[1], np.linalg.solve(J.T, np.ones(2)), rtol=1e-8)

@@ -63,3 +63,7 @@ def test_bad_inputs(stereo_images):
         calibrate_checkerboard([[np.zeros((60, 80), np.uint8)] * 3])
     with pytest.raises(InputError, match="grayscale"):
         find_checkerboard_corners(np.zeros((2, 3, 4, 5)))
+
+    for square in (np.inf, np.nan, 0.0):
+        with pytest.raises(InputError, match="square_size"):
+            calibrate_checkerboard([stereo_images[0][:1]], square_size=square)

@@ -1,4 +1,5 @@
 import numpy as np
+import optimistix as optx
 import pytest
 from scenes import random_points, random_rig, same_up_to_scale
 
@@ -97,3 +98,13 @@ def test_fit_camera_recovers_distorted_camera():
     assert 0.3 < float(noisy.rms) < 0.45
     with pytest.raises(InputError, match="distortion"):
         fit_camera(X, x, distortion="fisheye")
+
+
+def test_fit_camera_not_converging_raises_input_error():
+    rng = np.random.default_rng(6)
+    cam = random_rig(rng, V=1)[0]
+    X = random_points(rng, 30)
+    x = np.asarray(cam.project(X))[rng.permutation(30)]  # rows no longer match
+    with pytest.raises(InputError, match="did not converge.*rows of `points_image`"):
+        fit_camera(X, x, max_steps=5)
+    assert fit_camera(X, x, max_steps=5, throw=False).result != optx.RESULTS.successful

@@ -50,3 +50,11 @@ def test_epipolar_lines_and_sampson():
     g = jax.grad(lambda p: jnp.sum(sampson_distance(F, p, jnp.asarray(x[:, 1]))))(
         jnp.asarray(x[:, 0]))
     assert np.all(np.isfinite(g))
+
+
+def test_fundamental_of_identical_cameras_has_finite_gradient():
+    P = random_rig(np.random.default_rng(5), V=1).P[0]
+    W = jnp.arange(9.0).reshape(3, 3)
+    assert np.all(np.asarray(fundamental_from_projections(P, P)) == 0)
+    g = jax.grad(lambda Q: jnp.sum(W * fundamental_from_projections(Q, P)))(P)
+    assert np.all(np.isfinite(g))

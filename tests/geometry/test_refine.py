@@ -94,3 +94,21 @@ def test_bad_inputs():
         refine_calibration(rig.cameras, obs, X[:5])
     with pytest.raises(InputError, match="loss"):
         refine_calibration(rig.cameras, obs, X, loss="tukey")
+
+    bad = np.array(obs).copy()
+    bad[1, 3] = np.nan
+    with pytest.raises(InputError, match="camera 1, point 3"):
+        refine_calibration(rig.cameras, bad, X, visible=np.ones((2, 10), bool))
+    shuffled = np.array(obs)[:, rng.permutation(10)]
+    with pytest.raises(InputError, match="refine_calibration: Levenberg.*did not converge"):
+        refine_calibration(rig.cameras, shuffled, X, refine_points=False, max_steps=3)
+
+
+def test_camera_without_observations_has_nan_rms():
+    rng = np.random.default_rng(7)
+    rig = random_rig(rng, V=3)
+    X = random_points(rng, 20)
+    obs = np.array(jnp.swapaxes(rig.project(X), 0, 1))
+    obs[2] = np.nan
+    rms = np.asarray(refine_calibration(rig.cameras, obs, X, refine_points=False).rms)
+    assert rms[0] < 1e-6 and rms[1] < 1e-6 and np.isnan(rms[2])
