@@ -55,8 +55,10 @@ def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must look like 640x480 (WIDTHxHEIGHT); got "
-                                         f"{text!r}") from None
+        w = h = 0
+    if not (w > 0 and h > 0):
+        raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT positive integers, e.g. "
+                                         f"640x480; got {text!r}")
     return w, h
 
 
@@ -294,7 +296,13 @@ def cmd_refine(args) -> int:
     if args.points_world is not None and args.length is not None:
         raise InputError("give --length or calibration points, not both: the points fix the "
                          "scale.")
+    if not (np.isfinite(args.marker_weight) and args.marker_weight > 0):
+        raise InputError(f"--marker-weight must be a positive number; got "
+                         f"{args.marker_weight}.")
     config = load_config(args.config)
+    markers = {}
+    if args.points_world is not None:  # read before the minutes of tracking
+        markers = _read_markers(args.points_world, args.points_image, len(config.videos))
     recording = load_recording(config)
     progress = _Progress()
     masks = load_silhouettes(config, recording, progress)
@@ -304,9 +312,6 @@ def cmd_refine(args) -> int:
     result = track(recording, list(config.annotations), masks, params, progress)
     jax.config.update("jax_enable_x64", True)
     rig = read_calibration(config.calibration)
-    markers = {}
-    if args.points_world is not None:
-        markers = _read_markers(args.points_world, args.points_image, len(rig))
     progress("refining the cameras", 0, 1)
     fit = refine_rig(rig, np.asarray(result.points2d, np.float64), result.valid2d,
                      known_length=args.length, params=params.reconstruction,
@@ -440,6 +445,14 @@ def _camera_names(names: str | None, n_cameras: int, per: str) -> list[str] | No
     return out
 
 
+def _check_can_store_distortion(args) -> None:
+    """Refuse a DLT output (which holds no lens distortion) before the fit, not after it."""
+    if args.format == "dlt" or args.format is None and args.out.suffix.lower() == ".csv":
+        alternative = ", or fit with --distortion none" if hasattr(args, "distortion") else ""
+        raise InputError(f"{args.out}: the DLT format (.csv) cannot store lens distortion; "
+                         f"write a .toml (or .yml/.xml) file instead{alternative}.")
+
+
 def _write_and_report(rig, rms_rows, args) -> int:
     from octojax.io import write_calibration
 
@@ -454,6 +467,7 @@ def cmd_calibrate_checkerboard(args) -> int:
     from octojax.io.images import read_gray_images
 
     names = _camera_names(args.names, len(args.images), "image glob")
+    _check_can_store_distortion(args)  # OpenCV's calibration always fits distortion
     images = [read_gray_images(spec) for spec in args.images]
     log.info("finding %dx%d boards in %s images", *args.board,
              " + ".join(str(len(i)) for i in images))
@@ -478,6 +492,10 @@ def _read_markers(world_csv, image_csvs, n_cameras: int | None = None) -> dict:
         raise InputError(f"--points-image: {len(image_csvs)} files for {n_cameras} cameras; "
                          "give one per camera, in calibration order.")
     world = read_points_csv(world_csv, 3)
+    missing = np.flatnonzero(~np.all(np.isfinite(world), axis=1))
+    if missing.size:
+        raise InputError(f"{world_csv}: point {missing[0] + 1} has no (finite) x, y, z; every "
+                         "world point must be known (blank rows are for the image CSVs).")
     image = [read_points_csv(p, 2) for p in image_csvs]
     for path, x in zip(image_csvs, image, strict=True):
         if len(x) != len(world):
@@ -491,11 +509,17 @@ def cmd_calibrate_object(args) -> int:
     from octojax.geometry.refine import fit_camera
 
     markers = _read_markers(args.points_world, args.points_image)
-    world = markers["points_world"]
-    names = _camera_names(args.names, len(markers["points_image"]), "--points-image")
+    world, images = markers["points_world"], markers["points_image"]
+    names = _camera_names(args.names, len(images), "--points-image")
+    if args.distortion != "none":
+        _check_can_store_distortion(args)
+    marked = np.all(np.isfinite(images), axis=-1)  # (V, M)
+    for path, n in zip(args.points_image, marked.sum(axis=1), strict=True):
+        if n < 6:
+            raise InputError(f"{path}: only {n} of {len(world)} points marked; the DLT needs at "
+                             "least 6 per camera (a blank or nan row is a point not marked).")
     fits, rows = [], []
-    for v, image in enumerate(markers["points_image"]):
-        ok = np.all(np.isfinite(image), axis=1)
+    for v, (image, ok) in enumerate(zip(images, marked, strict=True)):
         fit = fit_camera(world[ok], image[ok], distortion=args.distortion)
         fits.append(fit)
         rows.append((f"cam{v}" if names is None else names[v], f"{int(ok.sum())}/{len(ok)}",

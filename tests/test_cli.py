@@ -1,10 +1,15 @@
 """The command line, as a user runs it."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from octojax.cli import main
+import octojax.io.config
+import octojax.pipeline
+from octojax.cli import build_parser, main
 from octojax.demo import calibration_frame, demo_rig
+from octojax.errors import InputError
 from octojax.io import read_calibration
 
 
@@ -58,3 +63,56 @@ def test_user_errors_are_one_clear_message(tmp_path, capsys):
                "--out", str(tmp_path / "c.toml")])
     assert rc == 2
     assert "no images match" in capsys.readouterr().err
+
+
+def test_calibrate_object_checks_inputs_before_fitting(tmp_path, capsys):
+    X = calibration_frame()
+    x = np.asarray(demo_rig().project(X))
+    world, cam0, cam1 = (tmp_path / n for n in ("world.csv", "cam0.csv", "cam1.csv"))
+    rows = "\n".join(",".join(map(str, p)) for p in X)
+    world.write_text("x,y,z\n" + rows + "\n", encoding="utf-8-sig")  # Excel's BOM
+    np.savetxt(cam0, x[:, 0], delimiter=",")
+    few = x[:, 1].copy()
+    few[5:] = np.nan
+    np.savetxt(cam1, few, delimiter=",")
+    base = ["calibrate", "object", "--points-world", str(world), "--points-image", str(cam0),
+            "--points-image", str(cam1)]
+    assert main(base + ["--out", str(tmp_path / "c.toml")]) == 2
+    assert f"{cam1}: only 5 of {len(X)} points marked" in capsys.readouterr().err
+    np.savetxt(cam1, x[:, 1], delimiter=",")
+    assert main(base + ["--distortion", "radial", "--out", str(tmp_path / "c.csv")]) == 2
+    assert "cannot store lens distortion" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(base + ["--image-size", "0x480", "--out", str(tmp_path / "c.toml")])
+    assert "must be WIDTHxHEIGHT positive integers" in capsys.readouterr().err
+    lines = cam0.read_text().splitlines()
+    lines[3] = ""  # a point camera 0 did not see
+    cam0.write_text("\n".join(lines) + "\n\n")
+    assert main(base + ["--out", str(tmp_path / "c.toml")]) == 0
+    assert f"{len(X) - 1}/{len(X)}" in capsys.readouterr().out
+
+
+def test_refine_checks_markers_before_tracking(tmp_path, monkeypatch):
+    monkeypatch.setattr(octojax.io.config, "load_config",
+                        lambda path: SimpleNamespace(videos=("cam0.avi", "cam1.avi")))
+
+    def no_tracking(config):
+        raise AssertionError("read the recording before checking the markers")
+
+    monkeypatch.setattr(octojax.pipeline, "load_recording", no_tracking)
+    world, cam0 = tmp_path / "world.csv", tmp_path / "cam0.csv"
+    np.savetxt(world, calibration_frame()[:8], delimiter=",")
+    np.savetxt(cam0, np.zeros((8, 2)), delimiter=",")
+
+    def refine(*extra):  # the command, without main()'s float32 switch for the whole session
+        args = build_parser().parse_args(["refine", "config.toml", "--out", str(tmp_path)]
+                                         + list(extra))
+        return args.func(args)
+
+    with pytest.raises(InputError, match="missing.csv: file not found"):
+        refine("--points-world", str(world), "--points-image", str(cam0),
+               str(tmp_path / "missing.csv"))
+    with pytest.raises(InputError, match="1 files for 2 cameras"):
+        refine("--points-world", str(world), "--points-image", str(cam0))
+    with pytest.raises(InputError, match="--marker-weight must be a positive number"):
+        refine("--marker-weight", "nan")

@@ -91,7 +91,8 @@ _K_WHAT = "3×3 intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
 _D_WHAT = "5 distortion coefficients [k1, k2, p1, p2, k3]"
 _R_WHAT = "Rodrigues rotation vector world → camera, 3 values in radians"
 _T_WHAT = "translation world → camera, 3 values in world units"
-_SIZE_WHAT = "[width, height] in pixels, two positive integers"
+_MAX_PIXELS = 1_000_000  # image sides beyond this are a typo, not a camera
+_SIZE_WHAT = f"[width, height] in pixels, two positive integers up to {_MAX_PIXELS}"
 
 _OCTOJAX_HEADER = """\
 octojax camera calibration, one [[camera]] table per camera in calibration order.
@@ -265,6 +266,11 @@ def _is_number(x) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
 
 
+def _is_pixels(x) -> bool:
+    """A whole number of pixels in 1.._MAX_PIXELS (range first: int(inf), int(nan) raise)."""
+    return _is_number(x) and 0 < x <= _MAX_PIXELS and x == int(x)
+
+
 def _all_numbers(value) -> bool:
     if isinstance(value, (list, tuple)):
         return all(_all_numbers(v) for v in value)
@@ -298,8 +304,7 @@ def _short(value, n: int = 60) -> str:
 
 
 def _size(value, ctx: str, key: str):
-    ok = isinstance(value, (list, tuple)) and len(value) == 2 and all(
-        _is_number(v) and float(v) == int(v) and int(v) > 0 for v in value)
+    ok = isinstance(value, (list, tuple)) and len(value) == 2 and all(map(_is_pixels, value))
     if not ok:
         raise CalibrationFileError(
             f"{ctx}: field `{key}` must be {_SIZE_WHAT}; got {_short(value)}.")
@@ -384,11 +389,10 @@ def _check_image_sizes(image_sizes, V: int, path: Path):
             out.append(None)
             continue
         s = tuple(s) if isinstance(s, (list, tuple, np.ndarray)) else s
-        if not (isinstance(s, tuple) and len(s) == 2 and all(
-                _is_number(v) and float(v) == int(v) and int(v) > 0 for v in s)):
+        if not (isinstance(s, tuple) and len(s) == 2 and all(map(_is_pixels, s))):
             raise InputError(
-                f"`image_sizes[{i}]` must be (width, height) in pixels, two positive integers,"
-                f" or None; got {_short(s)}."
+                f"`image_sizes[{i}]` must be (width, height) in pixels, two positive integers"
+                f" up to {_MAX_PIXELS}, or None; got {_short(s)}."
             )
         out.append((int(s[0]), int(s[1])))
     return tuple(out)
@@ -715,16 +719,17 @@ def _cv_int(fs, key, path):
     node = fs.getNode(key)
     if node.isNone():
         return None
-    if (node.isInt() or node.isReal()) and node.real() == int(node.real()) and node.real() > 0:
+    if (node.isInt() or node.isReal()) and _is_pixels(node.real()):
         return int(node.real())
-    raise CalibrationFileError(f"{path}: field `{key}` must be a positive integer (pixels).")
+    raise CalibrationFileError(
+        f"{path}: field `{key}` must be a positive integer up to {_MAX_PIXELS} (pixels).")
 
 
 def _cv_size(fs, i: int, width, height, path):
     a = _cv_array(fs, f"image_size_{i}", path, _SIZE_WHAT)
     if a is not None:
         a = a.reshape(-1)
-        if a.shape != (2,) or not np.all((a > 0) & (a == np.round(a))):
+        if a.shape != (2,) or not all(map(_is_pixels, a.tolist())):
             raise CalibrationFileError(
                 f"{path}: field `image_size_{i}` must be {_SIZE_WHAT}; got {a.tolist()}.")
         return int(a[0]), int(a[1])
@@ -789,6 +794,25 @@ def _read_opencv(path: Path) -> Rig:
     return _build_rig(records, path)
 
 
+def _cv_name_text(name: str, i: int, path: Path) -> str:
+    """`name` as ``fs.write`` must get it to read back unchanged: OpenCV's YAML reads an
+    unquoted true/false/null as a number or nothing, and drops trailing spaces."""
+    for text in (name, f'"{name}"'):
+        fs = cv2.FileStorage(path.suffix, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
+        fs.write("name", text)
+        try:
+            back = cv2.FileStorage(fs.releaseAndGetString(),
+                                   cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        except (cv2.error, SystemError):
+            continue
+        node = back.getNode("name")
+        if node.isString() and node.string() == name:
+            return text
+    raise InputError(
+        f"{path}: OpenCV FileStorage cannot store camera {i}'s name {name!r} unchanged; rename"
+        " the camera or use the 'octojax' format.")
+
+
 def _write_opencv(data: dict, path: Path) -> None:
     V = len(data["names"])
     if V != 2:
@@ -801,6 +825,7 @@ def _write_opencv(data: dict, path: Path) -> None:
             f"{path}: OpenCV FileStorage picks YAML/XML from the suffix; use one of"
             f" {', '.join(_OPENCV_WRITE_SUFFIXES)}."
         )
+    names = [_cv_name_text(n, i, path) for i, n in enumerate(data["names"])]
     Rs = np.asarray(rotation_matrix(jnp.asarray(data["rvec"])), np.float64)
     t = data["tvec"]
     R = Rs[1] @ Rs[0].T
@@ -828,7 +853,7 @@ def _write_opencv(data: dict, path: Path) -> None:
                     fs.write("", int(s[1]))
                     fs.endWriteStruct()
         for i in (0, 1):
-            fs.write(f"name_{i + 1}", str(data["names"][i]))
+            fs.write(f"name_{i + 1}", names[i])
             fs.write(f"K{i + 1}", data["K"][i])
             fs.write(f"D{i + 1}", data["dist"][i].reshape(1, 5))
         fs.write("R", R)

@@ -11,14 +11,24 @@ from octojax.errors import InputError
 
 def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
     """Read an (N, ncols) float table; comma or whitespace separated; a non-numeric first row
-    is a header and skipped; blank cells or ``nan`` mark missing points (kept as NaN)."""
+    is a header and skipped; ``#`` lines are comments; a blank row (but for trailing ones),
+    blank cells or ``nan`` mark missing points (kept as NaN)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: file not found.")
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()  # -sig: Excel's BOM
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read the file as UTF-8 text ({e}).") from None
+    while lines and not lines[-1].strip():
+        lines.pop()
     rows = []
-    for i, line in enumerate(path.read_text().splitlines()):
+    for i, line in enumerate(lines):
         line = line.strip()
-        if not line or line.startswith("#"):
+        if line.startswith("#"):
+            continue
+        if not line:
+            rows.append([np.nan] * ncols)
             continue
         cells = [c.strip() for c in (line.split(",") if "," in line else line.split())]
         try:

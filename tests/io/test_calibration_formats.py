@@ -14,6 +14,7 @@ import tomlkit
 from octojax.errors import CalibrationFileError, InputError
 from octojax.geometry import Camera, Rig, normalize_projection, project
 from octojax.io import CALIBRATION_FORMATS, read_calibration, write_calibration
+from octojax.io.points import read_points_csv
 
 SIZES = [(1280, 1024), (640, 480), (1920, 1080), (800, 600)]
 
@@ -247,6 +248,9 @@ def test_missing_field_names_file_camera_and_field(tmp_path, fmt):
     ("matrix", [[1.0, 0.0, 2.0], [0.5, 1.0, 3.0], [0.0, 0.0, 1.0]], "upper-triangular"),
     ("translation", ["a", 0.0, 1.0], "`translation` must hold numbers"),
     ("size", [640], "`size` must be"),
+    ("size", [float("inf"), 480], "`size` must be"),
+    ("size", [640, float("nan")], "`size` must be"),
+    ("size", [2_000_000, 480], "`size` must be .* up to 1000000"),
 ])
 def test_wrong_shape_or_value(tmp_path, field, value, expect):
     path = write_calibration(random_rig(2), tmp_path / "calib.toml")
@@ -316,6 +320,39 @@ def test_image_sizes_must_agree_with_file(tmp_path):
         read_calibration(path, image_sizes=[(1, 1), None])
     unsized = write_calibration(random_rig(2, sizes=False), tmp_path / "u.toml")
     assert read_calibration(unsized, image_sizes=SIZES[:2]).image_sizes == tuple(SIZES[:2])
+
+
+def test_non_finite_image_sizes_are_refused(tmp_path):
+    path = write_calibration(random_rig(2), tmp_path / "s.yml")
+    text = path.read_text()
+    path.write_text(re.sub(r"image_size_1: \[.*\]", "image_width: .inf\nimage_height: 480", text))
+    with pytest.raises(CalibrationFileError, match="`image_width` must be a positive integer"):
+        read_calibration(path)
+    path.write_text(re.sub(r"image_size_1: \[.*\]", "image_size_1: [ .nan, 480 ]", text))
+    with pytest.raises(CalibrationFileError, match="`image_size_1` must be"):
+        read_calibration(path)
+    unsized = write_calibration(random_rig(2, sizes=False), tmp_path / "u.toml")
+    with pytest.raises(InputError, match=r"`image_sizes\[0\]` must be"):
+        read_calibration(unsized, image_sizes=[(float("inf"), 480), None])
+
+
+@pytest.mark.parametrize("suffix", [".yml", ".xml"])
+def test_opencv_keeps_names_yaml_would_change(tmp_path, suffix):
+    for names in (["true", "null"], ["1", "a b"], ["false", "x "]):
+        path = write_calibration(random_rig(2, names=names), tmp_path / f"s{suffix}")
+        assert read_calibration(path).names == tuple(names)
+    with pytest.raises(InputError, match="cannot store camera 0's name"):
+        write_calibration(random_rig(2, names=['"q"', "b"]), tmp_path / f"q{suffix}")
+    assert not (tmp_path / f"q{suffix}").exists()
+
+
+def test_points_csv_blank_rows_and_bom(tmp_path):
+    path = tmp_path / "p.csv"
+    path.write_text("x,y\n10,20\n\n30,40\n,\n\n\n")
+    np.testing.assert_array_equal(read_points_csv(path, 2),
+                                  [[10, 20], [np.nan, np.nan], [30, 40], [np.nan, np.nan]])
+    path.write_text("1,2,3\n4,5,6\n", encoding="utf-8-sig")  # Excel's "CSV UTF-8"
+    np.testing.assert_array_equal(read_points_csv(path, 3), [[1, 2, 3], [4, 5, 6]])
 
 
 def test_opencv_needs_two_cameras(tmp_path):

@@ -193,7 +193,7 @@ def test_smallest_size_keeps_the_arm_in_view():
 
 
 def test_cli_synth_bad_fps_and_size(tmp_path, capsys):
-    for flags, name in ((["--fps", "0"], "fps"), (["--size", "0x0"], "size")):
+    for flags, name in ((["--fps", "0"], "fps"), (["--size", "32x24"], "size")):
         assert main(["synth", str(tmp_path / "s"), "--frames", "3", *flags]) == 2
         assert f"error: `{name}` (--{name}) must be" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
