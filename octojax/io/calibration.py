@@ -51,6 +51,7 @@ camera and the field; bad arguments raise :class:`~octojax.errors.InputError`.
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import tomllib
@@ -103,6 +104,8 @@ octojax camera calibration, one [[camera]] table per camera in calibration order
   rotation     Rodrigues rotation vector world -> camera (radians)
   translation  t in world units (see `units`): x_cam = R(rotation) x_world + t
 Pixels are (x, y) = (column, row), origin at the top-left corner."""
+
+log = logging.getLogger(__name__)
 
 
 # ------------------------------------------------------------------------------ public API
@@ -444,7 +447,12 @@ def _toml_kind(doc: dict, path: Path) -> str:
     )
 
 
-def _read_camera_table(t: dict, ctx: str, dist_key: str, dist_shapes) -> dict:
+def _read_camera_table(t: dict, ctx: str, dist_key: str, dist_shapes,
+                       known: frozenset = frozenset()) -> dict:
+    unknown = sorted(set(t) - {"name", "size", "matrix", dist_key, "rotation", "translation"}
+                     - known)
+    if unknown:  # a misspelt optional key (`sise`) would otherwise drop what it holds
+        log.warning("%s: ignoring unknown field(s) %s", ctx, ", ".join(map(repr, unknown)))
     K = _float_array(_field(t, "matrix", ctx, _K_WHAT), ctx, "matrix", _K_WHAT, ((3, 3),))
     return dict(
         K=_intrinsics(K, ctx, "matrix"),
@@ -512,12 +520,17 @@ def _read_anipose(path: Path, doc: dict) -> Rig:
         t = doc[key]
         name = _table_name(t, key, f"{path}: [{key}]")
         ctx = f"{path}: [{key}] ({name!r})"
-        if t.get("fisheye", False):
+        fisheye = t.get("fisheye", False)
+        if not isinstance(fisheye, bool):
+            raise CalibrationFileError(f"{ctx}: field `fisheye` must be true or false; got "
+                                       f"{_short(fisheye)}.")
+        if fisheye:
             raise CalibrationFileError(
                 f"{ctx} is a fisheye camera; octojax supports only the pinhole model with"
                 " (k1, k2, p1, p2, k3) distortion.")
         records.append(dict(name=name, **_read_camera_table(t, ctx, "distortions",
-                                                            ((5,), (1, 5)))))
+                                                            ((5,), (1, 5)),
+                                                            frozenset({"fisheye"}))))
     return _build_rig(records, path)
 
 

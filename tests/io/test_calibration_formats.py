@@ -111,6 +111,21 @@ def test_anipose_orders_cameras_numerically_and_accepts_nested_distortions(tmp_p
     assert_identical(rig, read_calibration(path))
 
 
+def test_anipose_fisheye_must_be_a_bool_and_unknown_fields_are_named(tmp_path, caplog):
+    path = write_calibration(random_rig(2), tmp_path / "calibration.toml", "anipose")
+    doc = tomlkit.parse(path.read_text())
+    doc["cam_0"]["fisheye"] = "no"
+    path.write_text(tomlkit.dumps(doc))
+    with pytest.raises(CalibrationFileError, match="`fisheye` must be true or false"):
+        read_calibration(path)
+    doc["cam_0"]["fisheye"] = False
+    doc["cam_1"]["sise"] = doc["cam_1"].pop("size")  # a misspelt optional key
+    path.write_text(tomlkit.dumps(doc))
+    with caplog.at_level("WARNING"):
+        rig = read_calibration(path)
+    assert rig.image_sizes[1] is None and "ignoring unknown field(s) 'sise'" in caplog.text
+
+
 @pytest.mark.parametrize("suffix", [".yml", ".yaml", ".xml"])
 def test_opencv_roundtrip(tmp_path, suffix):
     rig = random_rig(2, seed=5, first_at_origin=True)
