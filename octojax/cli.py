@@ -454,9 +454,15 @@ def _check_can_store_distortion(args) -> None:
 
 
 def _write_and_report(rig, rms_rows, args) -> int:
+    from octojax.geometry import distortion_folds_inside
     from octojax.io import write_calibration
 
     _print_table(rms_rows, ("camera", "images/points used", "RMS reprojection (px)"))
+    for v, size in enumerate(rig.image_sizes):
+        if size is not None and distortion_folds_inside(rig[v], size):
+            log.warning("camera %s: the fitted lens distortion folds inside the %dx%d image, "
+                        "so pixels near its corners cannot be undistorted (NaN); mark points "
+                        "nearer the corners, or fit with less distortion", rig.names[v], *size)
     path = write_calibration(rig, args.out, format=args.format)
     print(f"\nwrote {path}")
     return 0

@@ -256,6 +256,25 @@ def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)):
     return R, -R @ centre
 
 
+def distortion_folds_inside(camera: Camera, image_size: tuple[int, int],
+                            samples: int = 512) -> bool:
+    """Whether a (single, concrete) camera's lens model folds inside its image: along the ray
+    from the principal point to some corner, the distorted radius stops growing before it
+    reaches the corner's — the pixels beyond have no undistorted point (or a wrong one).
+    A fit whose marks leave the corners empty can give such a model with a small RMS."""
+    W, H = image_size
+    corners = camera.pixels_to_normalized(jnp.array(
+        [[0.0, 0.0], [W - 1.0, 0.0], [0.0, H - 1.0], [W - 1.0, H - 1.0]]))
+    s = jnp.linspace(0.0, 2.0, samples)[:, None, None]
+    along = s * corners[None]  # (samples, 4, 2) ideal points on the rays
+    reach = jnp.sum(distort(along, camera.distortion) * corners[None], -1)  # (samples, 4)
+    need = jnp.sum(corners * corners, -1)[None]
+    rising = jnp.cumprod(jnp.diff(reach, axis=0) > 0, axis=0).astype(bool)
+    # the farthest the distorted ray gets while it still rises, against the corner's radius
+    farthest = jnp.max(jnp.where(rising, reach[1:], 0.0), axis=0, keepdims=True)
+    return bool(jnp.any(farthest < need))
+
+
 def check_projection(name: str, P) -> None:
     """Require shape (..., 3, 4); on concrete input also finite values and rank-3 ``P[:, :3]``."""
     check_trailing_shape(name, P, (3, 4))

@@ -177,3 +177,16 @@ def test_undistort_flags_points_without_preimage_as_nan():
     J = jax.jacfwd(lambda p: cam.normalized_to_pixels(
         distort(cam.pixels_to_normalized(p), cam.distortion)))(jnp.asarray(u[1]))
     np.testing.assert_allclose(g[1], np.linalg.solve(J.T, np.ones(2)), rtol=1e-8)
+
+
+def test_a_lens_model_that_folds_inside_the_image_is_found():
+    from octojax.geometry import distortion_folds_inside
+
+    def cam(k):
+        return Camera([500.0, 500.0], [320.0, 240.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0],
+                      distortion=k)
+
+    assert distortion_folds_inside(cam([0.518, -17.6, 0.0, 0.0, 0.0]), (640, 480))
+    assert distortion_folds_inside(cam([-0.9, 0.0, 0.0, 0.0, 0.0]), (640, 480))
+    for k in ([0.0] * 5, [-0.15, 0.05, 0.001, -0.001, 0.0], [0.8, 0.8, 0.0, 0.0, 0.0]):
+        assert not distortion_folds_inside(cam(k), (640, 480))
