@@ -27,6 +27,7 @@ import numpy as np
 from skimage.graph import MCP_Geometric
 
 from octojax.errors import InputError
+from octojax.segment.pyramid import check_intensities
 
 _BACKGROUND_FRAMES = 64  # frames sampled to estimate the background
 _CANDIDATE_FRAMES = 8  # frames tried per click
@@ -41,19 +42,7 @@ _THRESHOLD = 3.0  # noise σ: the weak hysteresis threshold (the strong one is t
 
 # ----------------------------------------------------------------------------- checks
 def _check_video(video) -> np.ndarray:
-    video = np.asarray(video)
-    if video.ndim != 3 or min(video.shape) < 1:
-        raise InputError(f"`video` must have shape (T, H, W) with T, H, W ≥ 1; got {video.shape}.")
-    if not np.issubdtype(video.dtype, np.floating):
-        raise InputError(f"`video` must hold float intensities in [0, 1]; got dtype {video.dtype}"
-                         " (for 8-bit frames, give video / 255).")
-    video = video.astype(np.float32, copy=False)
-    if not np.isfinite(video).all():
-        raise InputError("`video` holds NaN or inf; give intensities in [0, 1].")
-    if video.min() < 0:
-        raise InputError(f"`video` must hold intensities in [0, 1]; its least is "
-                         f"{video.min():.4g} (rescale or clip it).")
-    return video
+    return check_intensities(video, "video").astype(np.float32, copy=False)
 
 
 def _check_silhouettes(silhouettes) -> np.ndarray:
