@@ -28,6 +28,7 @@ from octojax.errors import InputError
 from octojax.geometry._checks import check_finite, check_trailing_shape, is_concrete
 
 _TINY = 1e-12
+_R2_MAX = 1e4  # see distort
 
 
 # --------------------------------------------------------------------------- rotations
@@ -127,7 +128,11 @@ def distort(points_normalized: Float[Array, "... 2"], distortion: Float[Array, 5
     k1, k2, p1, p2, k3 = (distortion[i] for i in range(5))
     x, y = points_normalized[..., 0], points_normalized[..., 1]
     r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    # The radial polynomial is held at its value at r = 100 (89.4° off axis) beyond it: no lens
+    # model fitted on an image means anything there, and r⁶ of a point near the principal
+    # plane (r ~ 1e12) overflows float32 and turns the gradient to NaN (0 · inf).
+    s2 = jnp.minimum(r2, _R2_MAX)
+    radial = 1.0 + s2 * (k1 + s2 * (k2 + s2 * k3))
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
     return jnp.stack([xd, yd], axis=-1)

@@ -190,3 +190,27 @@ def test_a_lens_model_that_folds_inside_the_image_is_found():
     assert distortion_folds_inside(cam([-0.9, 0.0, 0.0, 0.0, 0.0]), (640, 480))
     for k in ([0.0] * 5, [-0.15, 0.05, 0.001, -0.001, 0.0], [0.8, 0.8, 0.0, 0.0, 0.0]):
         assert not distortion_folds_inside(cam(k), (640, 480))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("k", [(0.0, 0.0, 0.0, 0.0, 0.0), (0.1, 0.01, 0.001, -0.001, 0.001)])
+def test_projection_is_finite_with_finite_gradients_on_the_principal_plane(dtype, k):
+    # A point at depth 0 (or just off it) once overflowed float32 in the distortion polynomial:
+    # the value became inf and every gradient NaN, poisoning a whole bundle-adjustment step.
+    cam = Camera(np.array([500.0, 480.0], dtype), [320.0, 240.0], [0.1, -0.2, 0.05],
+                 [1.0, 2.0, 0.0], distortion=np.array(k, dtype))
+    X = jnp.asarray([[0.0, 0.0, 0.0], [3.0, -1.0, 1e-6], [2.0, 1.0, 5.0]], dtype)
+    X = X @ cam.R.astype(dtype)  # camera depth 0, ~1e-6, 5 (R orthonormal; t has z = 0)
+    loss = lambda cam, X: jnp.sum(jnp.tanh(cam.project(X) * 1e-3))  # noqa: E731
+    assert np.all(np.isfinite(cam.project(X)))
+    g_cam, g_X = jax.grad(loss, argnums=(0, 1))(cam, X)
+    for leaf in jax.tree_util.tree_leaves(g_cam) + [g_X]:
+        assert np.all(np.isfinite(leaf))
+    # an ordinary point is untouched by the far-field hold
+    near = jnp.asarray([[0.3, -0.2]], dtype)
+    x, y = near[0]
+    r2 = x * x + y * y
+    radial = 1 + k[0] * r2 + k[1] * r2**2 + k[4] * r2**3
+    want = [x * radial + 2 * k[2] * x * y + k[3] * (r2 + 2 * x * x),
+            y * radial + k[2] * (r2 + 2 * y * y) + 2 * k[3] * x * y]
+    np.testing.assert_allclose(distort(near, cam.distortion)[0], want, rtol=1e-6)
