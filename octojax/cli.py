@@ -25,6 +25,9 @@ import numpy as np
 from octojax.errors import InputError
 
 log = logging.getLogger("octojax")
+# calibrate object warns when a standard error of fx, fy, cx or cy exceeds this share of the focal
+# length (5 %: a focal length off by that scales every depth by as much)
+UNCERTAIN_INTRINSICS = 0.05
 
 
 def _setup(verbose: bool, x64: bool) -> None:
@@ -453,11 +456,12 @@ def _check_can_store_distortion(args) -> None:
                          f"write a .toml (or .yml/.xml) file instead{alternative}.")
 
 
-def _write_and_report(rig, rms_rows, args) -> int:
+def _write_and_report(rig, rms_rows, args, extra_header: tuple = ()) -> int:
     from octojax.geometry import distortion_folds_inside
     from octojax.io import write_calibration
 
-    _print_table(rms_rows, ("camera", "images/points used", "RMS reprojection (px)"))
+    _print_table(rms_rows, ("camera", "images/points used", "RMS reprojection (px)",
+                            *extra_header))
     for v, size in enumerate(rig.image_sizes):
         if size is not None and distortion_folds_inside(rig[v], size):
             log.warning("camera %s: the fitted lens distortion folds inside the %dx%d image, "
@@ -528,11 +532,21 @@ def cmd_calibrate_object(args) -> int:
     for v, (image, ok) in enumerate(zip(images, marked, strict=True)):
         fit = fit_camera(world[ok], image[ok], distortion=args.distortion)
         fits.append(fit)
-        rows.append((f"cam{v}" if names is None else names[v], f"{int(ok.sum())}/{len(ok)}",
-                     f"{float(fit.rms):.4f}"))
+        name = f"cam{v}" if names is None else names[v]
+        f, c, std = (np.asarray(a, float) for a in (fit.camera.focal, fit.camera.principal,
+                                                     fit.intrinsics_std))
+        rows.append((name, f"{int(ok.sum())}/{len(ok)}", f"{float(fit.rms):.4f}",
+                     f"{f[0]:.1f} ± {std[0]:.1f}, {f[1]:.1f} ± {std[1]:.1f}",
+                     f"{c[0]:.1f} ± {std[2]:.1f}, {c[1]:.1f} ± {std[3]:.1f}"))
+        if not np.all(std <= UNCERTAIN_INTRINSICS * f.mean()):
+            log.warning("camera %s: these marks leave its intrinsics uncertain (standard errors "
+                        "fx ± %.0f, fy ± %.0f, cx ± %.0f, cy ± %.0f px at an RMS of %.2f px): "
+                        "a small RMS does not make K right. Use an object whose points span the "
+                        "working volume in depth and fill the view, or more marks", name, *std,
+                        float(fit.rms))
     sizes = [args.image_size] * len(fits) if args.image_size else None
     rig = Rig.from_cameras([f.camera for f in fits], names=names, image_sizes=sizes)
-    return _write_and_report(rig, rows, args)
+    return _write_and_report(rig, rows, args, ("focal fx, fy (px)", "principal cx, cy (px)"))
 
 
 def build_parser() -> argparse.ArgumentParser:

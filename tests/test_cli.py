@@ -27,7 +27,7 @@ def test_calibrate_checkerboard_writes_file(shared_data, tmp_path, capsys):
     assert np.asarray(rig.cameras.translation[1])[0] == pytest.approx(-3.34, rel=0.01)
 
 
-def test_calibrate_object_from_csv(tmp_path, capsys):
+def test_calibrate_object_from_csv(tmp_path, capsys, caplog):
     rng = np.random.default_rng(0)
     rig = demo_rig()
     X = calibration_frame()
@@ -43,7 +43,9 @@ def test_calibrate_object_from_csv(tmp_path, capsys):
                "--points-image", str(tmp_path / "cam1.csv"), "--distortion", "radial",
                "--image-size", "640x480", "--out", str(out)])
     assert rc == 0
-    assert "63/64" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "63/64" in printed and "±" in printed  # the standard errors of K are shown
+    assert not [r for r in caplog.records if "uncertain" in r.getMessage()]
     got = read_calibration(out)
     assert got.image_sizes == ((640, 480), (640, 480))
     np.testing.assert_allclose(got.cameras.focal, rig.cameras.focal, rtol=0.01)
@@ -52,6 +54,21 @@ def test_calibrate_object_from_csv(tmp_path, capsys):
                "--points-image", str(tmp_path / "cam1.csv"), "--names", "left",
                "--out", str(tmp_path / "named.toml")])
     assert rc == 2 and "--names gives 1 name(s) for 2 cameras" in capsys.readouterr().err
+
+
+def test_calibrate_object_warns_when_a_nearly_flat_object_leaves_k_uncertain(tmp_path, capsys,
+                                                                              caplog):
+    rng = np.random.default_rng(1)
+    rig = demo_rig()
+    X = calibration_frame() * np.array([1.0, 1.0, 0.02])  # a plate 3 mm thick, 150 mm wide
+    x = np.asarray(rig.project(X)) + rng.normal(scale=0.5, size=(len(X), 2, 2))
+    np.savetxt(tmp_path / "world.csv", X, delimiter=",", header="x,y,z", comments="")
+    np.savetxt(tmp_path / "cam0.csv", x[:, 0], delimiter=",", header="x,y", comments="")
+    rc = main(["calibrate", "object", "--points-world", str(tmp_path / "world.csv"),
+               "--points-image", str(tmp_path / "cam0.csv"), "--out", str(tmp_path / "c.toml")])
+    assert rc == 0  # written, since the user may have no better object, but with the warning
+    warned = [r.getMessage() for r in caplog.records if "uncertain" in r.getMessage()]
+    assert len(warned) == 1 and "cam0" in warned[0] and "fx ±" in warned[0]
 
 
 def test_user_errors_are_one_clear_message(tmp_path, capsys):

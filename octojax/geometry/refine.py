@@ -107,7 +107,12 @@ class CameraFit(eqx.Module):
 
     ``camera``: the refined camera; ``rms``: RMS reprojection error (pixels) over the points;
     ``residuals`` (N, 2): projected − observed pixels; ``num_steps``; ``result``: optimistix
-    result code (``optimistix.RESULTS.successful`` when converged).
+    result code (``optimistix.RESULTS.successful`` when converged); ``intrinsics_std`` (4,):
+    standard errors of fx, fy, cx, cy (pixels), linearised at the fit from the residuals,
+    σ² (JᵀJ)⁻¹ with σ² = Σ r² / (2N − free parameters) (Hartley & Zisserman 2004, §5.2.3).
+    A small RMS says the points are fitted, not that K is known: a nearly flat object, or
+    one that fills little of the view, leaves K uncertain by tens of percent at an RMS of
+    half a pixel, and this is how large that is.
     """
 
     camera: Camera
@@ -115,6 +120,7 @@ class CameraFit(eqx.Module):
     residuals: Float[Array, "N 2"]
     num_steps: Int[Array, ""]
     result: optx.RESULTS
+    intrinsics_std: Float[Array, " 4"]
 
 
 def fit_camera(
@@ -180,8 +186,30 @@ def _fit_camera(cam0, X, x, distortion, fix_skew, max_steps, rtol, atol):
     )
     cam = _apply(cam0, sol.value, scales, mask)
     r = cam.project(X) - x
+    std = _intrinsics_std(lambda y: residuals(y, None), sol.value, scales["focal"])
     return CameraFit(cam, jnp.sqrt(jnp.mean(jnp.sum(r * r, -1))), r, sol.stats["num_steps"],
-                     sol.result)
+                     sol.result, std)
+
+
+def _intrinsics_std(residuals, y, focal_scale):
+    """Linearised standard errors of (fx, fy, cx, cy) in pixels at the solution ``y`` (a dict
+    of scaled deltas whose first fields are focal and principal); see :class:`CameraFit`."""
+    y = jax.lax.stop_gradient(y)
+    names = ["focal", "principal"] + [n for n in y if n not in _INTRINSIC]
+    sizes = [y[n].size for n in names]
+
+    def unravel(flat):
+        parts = jnp.split(flat, np.cumsum(sizes)[:-1])
+        return {n: p.reshape(y[n].shape) for n, p in zip(names, parts, strict=True)}
+
+    flat = jnp.concatenate([y[n].reshape(-1) for n in names])
+    J = jax.jacfwd(lambda f: residuals(unravel(f)).reshape(-1))(flat)  # (2N, p)
+    free = jnp.sum(J * J, axis=0) > 0  # masked distortion terms have zero columns
+    r = residuals(y).reshape(-1)
+    dof = jnp.maximum(r.size - jnp.sum(free), 1)
+    H = J.T @ J + jnp.diag(jnp.where(free, 0.0, 1.0))
+    cov = jnp.linalg.inv(H) * (r @ r / dof)
+    return jnp.sqrt(jnp.clip(jnp.diag(cov)[:4], 0.0)) * focal_scale
 
 
 class BundleAdjustment(eqx.Module):

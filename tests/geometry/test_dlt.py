@@ -108,3 +108,29 @@ def test_fit_camera_not_converging_raises_input_error():
     with pytest.raises(InputError, match="did not converge.*rows of `points_image`"):
         fit_camera(X, x, max_steps=5)
     assert fit_camera(X, x, max_steps=5, throw=False).result != optx.RESULTS.successful
+
+
+def test_fit_camera_intrinsics_std_predicts_the_spread_of_refits():
+    # The linearised standard errors must match how far K actually scatters over noisy refits
+    # of the same object, and grow when the object is nearly flat (a small RMS either way).
+    rng = np.random.default_rng(11)
+    cam = random_rig(rng, V=1)[0]
+    X = random_points(rng, 25)
+    x = np.asarray(cam.project(X))
+    truth = np.concatenate([np.asarray(cam.focal), np.asarray(cam.principal)])
+    errors, stds = [], []
+    for _ in range(40):
+        fit = fit_camera(X, x + rng.normal(scale=0.5, size=x.shape))
+        errors.append(np.concatenate([fit.camera.focal, fit.camera.principal]) - truth)
+        stds.append(np.asarray(fit.intrinsics_std))
+    spread, predicted = np.std(errors, axis=0), np.mean(stds, axis=0)
+    assert np.all(predicted > 0)
+    np.testing.assert_allclose(spread / predicted, 1.0, atol=0.45)
+    flat = X * np.array([1.0, 1.0, 0.01]) + np.array([0.0, 0.0, 1.0]) * np.mean(X[:, 2])
+    xf = np.asarray(cam.project(flat)) + rng.normal(scale=0.5, size=x.shape)
+    fit_flat = fit_camera(flat, xf, max_steps=1000)
+    assert float(fit_flat.rms) < 1.0  # fitted as well ...
+    assert np.min(np.asarray(fit_flat.intrinsics_std)[:2]) > 5 * np.max(predicted[:2])  # ... K not
+    # with distortion terms free (and masked ones zero) the errors stay finite and positive
+    fit_r = fit_camera(X, x + rng.normal(scale=0.5, size=x.shape), distortion="radial")
+    assert np.all(np.isfinite(fit_r.intrinsics_std)) and np.all(fit_r.intrinsics_std > 0)
