@@ -225,17 +225,21 @@ def cmd_export(args) -> int:
         except ValueError:
             raise InputError(f"--session-start must be an ISO date and time such as "
                              f"2024-05-01T12:00:00+00:00; got {args.session_start!r}") from None
+    from octojax.io import movement, nwb
+
+    # every package a requested file needs, before any file is written
+    if args.nwb is not None:
+        nwb.require_modules()
+    if args.movement is not None or args.movement_views is not None:
+        movement.require_modules()
     written = []
     if args.nwb is not None:
-        from octojax.io.nwb import write_nwb
-
-        written.append(write_nwb(args.dir, args.nwb, rig=args.calibration,
-                                 session_start_time=start))
+        written.append(nwb.write_nwb(args.dir, args.nwb, rig=args.calibration,
+                                     session_start_time=start, world_unit=args.units))
     if args.movement is not None or args.movement_views is not None:
-        from octojax.io.movement import write_movement
-
-        written += write_movement(args.dir, args.movement,
-                                  views_path=args.movement_views).values()
+        written += movement.write_movement(args.dir, args.movement,
+                                           views_path=args.movement_views,
+                                           world_unit=args.units).values()
     print("wrote:\n  " + "\n  ".join(str(p) for p in written))
     return 0
 
@@ -481,13 +485,15 @@ def cmd_calibrate_checkerboard(args) -> int:
     images = [read_gray_images(spec) for spec in args.images]
     log.info("finding %dx%d boards in %s images", *args.board,
              " + ".join(str(len(i)) for i in images))
-    res = calibrate_checkerboard(images, board=args.board, square_size=args.square, names=names)
+    square = 1.0 if args.square is None else args.square
+    units = args.units or ("squares" if args.square is None else "mm")
+    res = calibrate_checkerboard(images, board=args.board, square_size=square, names=names)
     rows = [(res.rig.names[v], f"{int(res.found[v].sum())}/{res.found.shape[1]}",
              f"{res.rms[v]:.4f}") for v in range(len(res.rig))]
     for v in range(1, len(res.rig)):
         log.info("stereo RMS %s–%s: %.4f px", res.rig.names[0], res.rig.names[v],
                  res.stereo_rms[v])
-    return _write_and_report(res.rig, rows, args)
+    return _write_and_report(res.rig.replace(units=units), rows, args)
 
 
 def _read_markers(world_csv, image_csvs, n_cameras: int | None = None) -> dict:
@@ -545,7 +551,8 @@ def cmd_calibrate_object(args) -> int:
                         "working volume in depth and fill the view, or more marks", name, *std,
                         float(fit.rms))
     sizes = [args.image_size] * len(fits) if args.image_size else None
-    rig = Rig.from_cameras([f.camera for f in fits], names=names, image_sizes=sizes)
+    rig = Rig.from_cameras([f.camera for f in fits], names=names, image_sizes=sizes,
+                           units=args.units or "mm")
     return _write_and_report(rig, rows, args, ("focal fx, fy (px)", "principal cx, cy (px)"))
 
 
@@ -603,6 +610,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the cameras for the NWB file (default: the calibration run.json names)")
     ex.add_argument("--session-start", default=None,
                     help="the NWB session's start, ISO 8601 (default: now, with a warning)")
+    ex.add_argument("--units", default=None,
+                    help="the world unit of the 3D points (default: the calibration's, as "
+                         "run.json records it)")
     ex.set_defaults(func=cmd_export)
 
     ba = sub.add_parser("batch", help="track every recording of a dataset, locally or on a"
@@ -700,6 +710,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--format", choices=formats, default=None,
                        help="file format (default: from the extension; .toml → octojax)")
         q.add_argument("--names", default=None, help="camera names, comma separated")
+        q.add_argument("--units", default=None,
+                       help="the world unit, stored in the calibration and every export "
+                            "(default mm; squares for a checkerboard without --square)")
 
     cb = csub.add_parser("checkerboard", help="from checkerboard images")
     cb.add_argument("--images", action="append", required=True, metavar="GLOB",
@@ -707,8 +720,9 @@ def build_parser() -> argparse.ArgumentParser:
                          " in camera order (the k-th images of all cameras are simultaneous)")
     cb.add_argument("--board", type=_board, default=(9, 6),
                     help="inner corners per row x per column (default 9x6)")
-    cb.add_argument("--square", type=float, default=1.0,
-                    help="square size in world units, e.g. mm (default 1)")
+    cb.add_argument("--square", type=float, default=None,
+                    help="square size in world units (--units, default mm); without it the "
+                         "unit is one square")
     common(cb)
     cb.set_defaults(func=cmd_calibrate_checkerboard)
 

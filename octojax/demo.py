@@ -33,7 +33,8 @@ def demo_rig(baseline_deg: float = 80.0, distance_mm: float = 700.0) -> Rig:
         R, t = look_at([distance_mm * np.cos(a), distance_mm * np.sin(a), 150.0], (0, 0, 40))
         K = np.array([[900.0, 0.0, 320.0], [0.0, 900.0, 240.0], [0.0, 0.0, 1.0]])
         cams.append(Camera.from_krt(K, R, t, distortion=[-0.12, 0.08, 0.0, 0.0, 0.0]))
-    return Rig.from_cameras(cams, names=("left", "right"), image_sizes=((640, 480),) * 2)
+    return Rig.from_cameras(cams, names=("left", "right"), image_sizes=((640, 480),) * 2,
+                            units="mm")
 
 
 def calibration_frame(spacing_mm: float = 50.0, n: int = 4) -> np.ndarray:

@@ -91,7 +91,8 @@ class Result:
     points2d (V, T, N, 2) px, valid2d (V, T, N), masks (V, T, H, W) bool, flags2d (V, T) and
     flags3d (T,) bitmasks, reasons: per frame the list of what went wrong ("cam0: empty", …),
     timings: seconds per stage (wall, compile, warm), segmentations: what SWA found per view
-    (for the pyramid pictures; None when the silhouettes came from another tool).
+    (for the pyramid pictures; None when the silhouettes came from another tool), units: the
+    calibration's world unit of points3d (None when it does not say).
     """
 
     points3d: np.ndarray
@@ -108,6 +109,7 @@ class Result:
     names: tuple[str, ...]
     timings: dict = field(default_factory=dict)
     segmentations: list | None = None  # SWA's VideoSegmentation per view, when SWA ran
+    units: str | None = None
 
     @property
     def valid_frames(self) -> np.ndarray:
@@ -231,7 +233,7 @@ def track(
         reprojection_error=np.asarray(b3.reprojection_error), time=recording.time,
         frame=recording.start + np.arange(T), points2d=curves, valid2d=usable, masks=masks,
         flags2d=flags2d, flags3d=flags3d, reasons=reasons, names=tuple(rig.names),
-        timings=timer.summary())
+        timings=timer.summary(), units=rig.units)
 
 
 def load_recording(config: Config) -> Recording:

@@ -374,7 +374,7 @@ def refine_rig(
         cams0, points_image, points_world, refine_intrinsics=refine_intrinsics, loss=loss,
         loss_scale=loss_scale, extra_residuals=extra, max_steps=max_steps, throw=throw,
         jacobian_scaling=method == "curves", hold_gauge=not with_points)
-    refined = Rig(ba.cameras, rig.names, rig.image_sizes)
+    refined = rig.replace(ba.cameras)
     scale = 1.0
     if known_length is not None:
         lengths = np.asarray(reconstruct(refined, curves, valid, params).length)
@@ -383,7 +383,7 @@ def refine_rig(
             scale = float(known_length) / float(np.median(lengths))
             cams = eqx.tree_at(lambda c: c.translation, ba.cameras,
                                ba.cameras.translation * scale)
-            refined = Rig(cams, rig.names, rig.image_sizes)
+            refined = rig.replace(cams)
     after = backbone_residuals(refined, curves, valid, params)
     curves3d = None
     if method == "curves":  # scaling the translations scales the world about its origin

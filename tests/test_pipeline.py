@@ -45,6 +45,7 @@ def test_demo_accuracy_and_files(demo):
     assert set(run_json["timings"]["compile_s"]) >= {"skeletal_points", "backbones_3d"}
     assert run_json["versions"]["jax"] and len(run_json["frames"]) == 4
     assert run_json["config"]["videos"][0].endswith("cam0.avi")
+    assert run_json["units"] == "mm"  # the calibration's world unit, for the exports
 
 
 def test_demo_writes_report_overlays_and_3d_figure(demo, images_in_chromium):

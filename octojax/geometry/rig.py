@@ -34,15 +34,18 @@ def _image_size(size) -> tuple[int, int] | None:
 class Rig(eqx.Module):
     """V cameras as one batched :class:`Camera` (every field has a leading axis V).
 
-    ``names`` and ``image_sizes`` ((width, height) in pixels, or None when unknown) are static.
-    Camera order is the calibration order and is never re-sorted.
+    ``names``, ``image_sizes`` ((width, height) in pixels, or None when unknown) and ``units``
+    (the world unit of the translations and of every 3D point, e.g. "mm"; None when the
+    calibration does not say) are static. Camera order is the calibration order and is never
+    re-sorted.
     """
 
     cameras: Camera
     names: tuple[str, ...] = eqx.field(static=True)
     image_sizes: tuple[tuple[int, int] | None, ...] = eqx.field(static=True)
+    units: str | None = eqx.field(static=True)
 
-    def __init__(self, cameras: Camera, names=None, image_sizes=None):
+    def __init__(self, cameras: Camera, names=None, image_sizes=None, units=None):
         V = int(np.shape(cameras.focal)[0]) if np.ndim(cameras.focal) == 2 else -1
         if V < 1:
             raise InputError(
@@ -57,23 +60,38 @@ class Rig(eqx.Module):
             )
         if len(set(names)) != V:
             raise InputError(f"Rig camera names must be unique; got {names}.")
+        if units is not None and (not isinstance(units, str) or not units.strip()):
+            raise InputError(f"Rig `units` must be None (unknown) or a unit such as \"mm\"; got "
+                             f"{units!r}.")
         self.cameras, self.names, self.image_sizes = cameras, names, sizes
+        self.units = None if units is None else units.strip()
 
     @classmethod
-    def from_cameras(cls, cameras, names=None, image_sizes=None) -> Rig:
+    def from_cameras(cls, cameras, names=None, image_sizes=None, units=None) -> Rig:
         """Stack a sequence of single cameras."""
         cameras = list(cameras)
         if not cameras:
             raise InputError("`cameras` is empty; a rig needs at least one camera.")
-        return cls(jax.tree.map(lambda *xs: jnp.stack(xs), *cameras), names, image_sizes)
+        return cls(jax.tree.map(lambda *xs: jnp.stack(xs), *cameras), names, image_sizes, units)
 
     @classmethod
-    def from_projections(cls, P: Float[Array, "V 3 4"], names=None, image_sizes=None) -> Rig:
+    def from_projections(cls, P: Float[Array, "V 3 4"], names=None, image_sizes=None,
+                         units=None) -> Rig:
         """From projection matrices (V, 3, 4); distortion zero."""
         if np.ndim(P) != 3 or np.shape(P)[1:] != (3, 4):
             raise InputError(f"`P` must have shape (V, 3, 4); got {np.shape(P)}.")
         check_projection("P", P)
-        return cls(jax.vmap(Camera.from_projection)(jnp.asarray(P)), names, image_sizes)
+        return cls(jax.vmap(Camera.from_projection)(jnp.asarray(P)), names, image_sizes, units)
+
+    def replace(self, cameras: Camera | None = None, **static) -> Rig:
+        """This rig with other cameras and/or static fields (names, image_sizes, units)."""
+        fields = {"names": self.names, "image_sizes": self.image_sizes, "units": self.units}
+        unknown = set(static) - set(fields)
+        if unknown:
+            raise InputError(f"Rig.replace: unknown field(s) {sorted(unknown)}; give cameras, "
+                             "names, image_sizes or units.")
+        fields.update(static)
+        return Rig(self.cameras if cameras is None else cameras, **fields)
 
     def __len__(self) -> int:
         return len(self.names)

@@ -7,13 +7,14 @@ content when reading, ``"octojax"`` when writing). Every camera model here is th
 ``(k1, k2, p1, p2, k3)``, pixels ``(x, y)`` = (column, row) with origin at the top-left.
 
 ``"octojax"`` (TOML; lossless)
-    Top level ``format = "octojax-calibration"``, ``version = 1``, ``units = "mm"``
-    (informational: values are never rescaled), then one ``[[camera]]`` table per camera in
-    calibration order with ``name`` (string), ``size = [width, height]`` (pixels; omitted when
-    unknown), ``matrix`` (3×3 K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]], pixels),
-    ``distortion`` ([k1, k2, p1, p2, k3]), ``rotation`` (Rodrigues vector world → camera,
-    radians) and ``translation`` (world units). Floats are written with ``repr`` precision, so
-    a rig round-trips bit for bit.
+    Top level ``format = "octojax-calibration"``, ``version = 1``, ``units = "mm"`` (the
+    world unit, read into :attr:`Rig.units <octojax.geometry.Rig>` and written from it,
+    omitted when the rig's is unknown; values are never rescaled), then one ``[[camera]]``
+    table per camera in calibration order with ``name`` (string), ``size = [width, height]``
+    (pixels; omitted when unknown), ``matrix`` (3×3 K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]],
+    pixels), ``distortion`` ([k1, k2, p1, p2, k3]), ``rotation`` (Rodrigues vector world →
+    camera, radians) and ``translation`` (world units). Floats are written with ``repr``
+    precision, so a rig round-trips bit for bit.
 
 ``"dlt"`` (CSV; DLTdv, easyWand, Argus)
     11 rows, one column per camera, comma separated, no header: the coefficients L1…L11 of
@@ -335,7 +336,7 @@ def _field(table: dict, key: str, ctx: str, what: str):
     return table[key]
 
 
-def _build_rig(records: list[dict], path: Path) -> Rig:
+def _build_rig(records: list[dict], path: Path, units: str | None = None) -> Rig:
     """Rig from per-camera dicts with K (3, 3), dist (5,), rvec (3,), tvec (3,), name, size."""
     K = np.stack([r["K"] for r in records])
     cameras = Camera(
@@ -347,13 +348,14 @@ def _build_rig(records: list[dict], path: Path) -> Rig:
         distortion=jnp.asarray(np.stack([r["dist"] for r in records])),
     )
     try:
-        return Rig(cameras, [r["name"] for r in records], [r["size"] for r in records])
+        return Rig(cameras, [r["name"] for r in records], [r["size"] for r in records], units)
     except InputError as e:
         raise CalibrationFileError(f"{path}: {e}") from None
 
 
 def rig_arrays(rig: Rig) -> dict:
-    """float64 numpy copies of a rig's parameters: K (V,3,3), dist, rvec, tvec, names, sizes."""
+    """float64 numpy copies of a rig's parameters: K (V,3,3), dist, rvec, tvec; and its names,
+    sizes and units."""
     c = rig.cameras
     f, p, s = (np.asarray(x, np.float64) for x in (c.focal, c.principal, c.skew))
     V = len(rig)
@@ -363,7 +365,7 @@ def rig_arrays(rig: Rig) -> dict:
     data = dict(K=K, dist=np.asarray(c.distortion, np.float64),
                 rvec=np.asarray(c.rotation, np.float64),
                 tvec=np.asarray(c.translation, np.float64),
-                names=rig.names, sizes=rig.image_sizes)
+                names=rig.names, sizes=rig.image_sizes, units=rig.units)
     for key, label in (("K", "intrinsics"), ("dist", "distortion"), ("rvec", "rotation"),
                        ("tvec", "translation")):
         bad = ~np.all(np.isfinite(data[key].reshape(V, -1)), axis=-1)
@@ -413,7 +415,7 @@ def _merge_image_sizes(rig: Rig, image_sizes, path: Path) -> Rig:
                 f" for camera {i} ({rig.names[i]!r})."
             )
         merged.append(stored if stored is not None else new)
-    return Rig(rig.cameras, rig.names, merged)
+    return rig.replace(image_sizes=merged)
 
 
 def _floats(a) -> list:
@@ -486,7 +488,7 @@ def _read_octojax(path: Path, doc: dict) -> Rig:
         raise CalibrationFileError(
             f"{path}: field `version` is {version}, newer than this octojax reads"
             f" ({_OCTOJAX_VERSION}); update octojax.")
-    if "units" in doc and not isinstance(doc["units"], str):
+    if "units" in doc and (not isinstance(doc["units"], str) or not doc["units"].strip()):
         raise CalibrationFileError(
             f"{path}: field `units` must be a string such as \"mm\"; got {_short(doc['units'])}.")
     cams = doc.get("camera")
@@ -502,7 +504,7 @@ def _read_octojax(path: Path, doc: dict) -> Rig:
         name = _table_name(t, f"cam{i}", f"{path}: camera {i}")
         ctx = f"{path}: camera {i} ({name!r})"
         records.append(dict(name=name, **_read_camera_table(t, ctx, "distortion", ((5,),))))
-    return _build_rig(records, path)
+    return _build_rig(records, path, doc.get("units"))
 
 
 def _read_anipose(path: Path, doc: dict) -> Rig:
@@ -553,7 +555,8 @@ def _octojax_document(data: dict):
     doc.add(tomlkit.nl())
     doc["format"] = _OCTOJAX_TAG
     doc["version"] = _OCTOJAX_VERSION
-    doc["units"] = "mm"
+    if data["units"] is not None:
+        doc["units"] = data["units"]
     cams = tomlkit.aot()
     for i in range(len(data["names"])):
         cams.append(_camera_table(data, i, "distortion"))

@@ -25,12 +25,13 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.io.nwb import node_names
-from octojax.io.results import check_output_files, read_backbones
+from octojax.io.results import check_output_files, points_unit, read_backbones
 
 _INSTALL = 'pip install "octojax[movement]"'
 
 
-def _modules():
+def require_modules():
+    """The optional packages this export needs; an InputError saying how to install them."""
     try:
         import xarray as xr
         from movement.io import load_poses
@@ -70,18 +71,19 @@ def _poses(load_poses, points, valid, arrays, nodes, individual, fps, unit):
 
 
 def to_movement_dataset(source, *, individual: str = "arm", fps: float | None = None,
-                        world_unit: str = "mm"):
+                        world_unit: str | None = None):
     """The 3D backbone of a result as a movement poses dataset (module docstring).
 
     ``source``: a result folder, a :class:`~octojax.pipeline.Result` or read_result's dict.
-    ``fps``: defaults to the run's, else 1 / the median time step. Returns an
+    ``fps``: defaults to the run's, else 1 / the median time step; ``world_unit`` (the
+    dataset's ``space_unit``) to the calibration's, "unknown" when it does not say. Returns an
     ``xarray.Dataset`` with ``position`` (T, 3, N, 1).
     """
-    _, load_poses, _ = _modules()
+    _, load_poses, _ = require_modules()
     arrays = read_backbones(source)
     T, N = arrays["points3d"].shape[:2]
     ds = _poses(load_poses, arrays["points3d"], arrays["valid3d"], arrays, node_names(N),
-                individual, _fps(arrays, fps), world_unit)
+                individual, _fps(arrays, fps), points_unit(arrays, world_unit))
     err = np.asarray(arrays["reprojection_error"], np.float64)[..., None]
     ds["reprojection_error"] = (("time", "keypoints", "individuals"), err,
                                 {"units": "pixels"})
@@ -92,7 +94,7 @@ def to_movement_dataset(source, *, individual: str = "arm", fps: float | None = 
 def to_movement_views(source, *, individual: str = "arm", fps: float | None = None):
     """The 2D backbones of a result as one movement poses dataset with a ``view`` dimension
     (camera names): ``position`` (V, T, 2, N, 1) px, ``confidence`` (V, T, N, 1)."""
-    xr, load_poses, _ = _modules()
+    xr, load_poses, _ = require_modules()
     arrays = read_backbones(source)
     N = arrays["points3d"].shape[1]
     fps = _fps(arrays, fps)
@@ -104,7 +106,8 @@ def to_movement_views(source, *, individual: str = "arm", fps: float | None = No
 
 def write_movement(source, path: str | Path | None = None, *,
                    views_path: str | Path | None = None, individual: str = "arm",
-                   fps: float | None = None, world_unit: str = "mm") -> dict[str, Path]:
+                   fps: float | None = None, world_unit: str | None = None
+                   ) -> dict[str, Path]:
     """Write the 3D backbone to ``path`` and/or the 2D backbones to ``views_path`` as movement
     netCDF files. Returns {"movement": path, "movement_views": views_path}, those given."""
     files = check_output_files({"`path`": path, "`views_path`": views_path})
@@ -126,7 +129,7 @@ def write_movement(source, path: str | Path | None = None, *,
 def read_movement(path: str | Path):
     """Load a movement netCDF file into memory and check it with movement's poses validator
     (required variables ``position``, ``confidence`` and dimensions)."""
-    xr, _, ValidPosesInputs = _modules()
+    xr, _, ValidPosesInputs = require_modules()
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: netCDF file not found.")

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.io.results import check_output_files, read_backbones
+from octojax.io.results import check_output_files, points_unit, read_backbones
 
 log = logging.getLogger(__name__)
 
@@ -44,9 +44,11 @@ _INSTALL = 'pip install "octojax[nwb]"'
 _PIXEL_FRAME = ("(0, 0) is the centre of the top-left pixel; x to the right (column), y down "
                 "(row), in pixels of the camera's image")
 _CONFIDENCE = "1 where octojax marked the point valid, 0 where invalid (position NaN)"
+_NWB_UNITS = {"mm": "millimeters", "cm": "centimeters", "m": "meters"}
 
 
-def _modules():
+def require_modules():
+    """The optional packages this export needs; an InputError saying how to install them."""
     try:
         import ndx_pose
         import pynwb
@@ -104,7 +106,7 @@ def _camera_arrays(rig, names: tuple[str, ...], named: bool) -> dict | None:
                              "was tracked with.")
         order = [rig.names.index(n) for n in names]
         rig = Rig.from_cameras([rig[i] for i in order], names,
-                               [rig.image_sizes[i] for i in order])
+                               [rig.image_sizes[i] for i in order], rig.units)
     data = rig_arrays(rig)
     data["R"] = np.stack([cv2.Rodrigues(r)[0] for r in data["rvec"]])
     return data
@@ -118,7 +120,7 @@ def write_nwb(
     session_description: str = "3D backbone of an elongated soft body tracked with octojax",
     identifier: str | None = None,
     session_start_time: datetime.datetime | None = None,
-    world_unit: str = "millimeters",
+    world_unit: str | None = None,
 ) -> Path:
     """Write a tracking result as an NWB file (layout in the module docstring).
 
@@ -134,15 +136,16 @@ def write_nwb(
     session_description, identifier, session_start_time :
         NWB file metadata; identifier defaults to a random UUID, session_start_time (the start
         of the video files, timezone-aware) to now, with a warning.
-    world_unit : str
-        Unit of the 3D points (the calibration's world unit).
+    world_unit : str, optional
+        Unit of the 3D points; default: the calibration's (run.json's ``units``, else the
+        rig's; "mm" is written "millimeters"), "unknown" with a warning when neither says.
 
     Returns
     -------
     Path
         The written file.
     """
-    pynwb, ndx_pose = _modules()
+    pynwb, ndx_pose = require_modules()
     from hdmf.common import DynamicTable, VectorData
 
     import octojax
@@ -152,7 +155,13 @@ def write_nwb(
     names = arrays["names"]
     T, N = arrays["points3d"].shape[:2]
     V = len(names)
-    cams = _camera_arrays(_rig_of(arrays, rig), names, arrays["named"])
+    rig = _rig_of(arrays, rig)
+    cams = _camera_arrays(rig, names, arrays["named"])
+    world_unit = points_unit(arrays, world_unit, rig)
+    if world_unit == "unknown":
+        log.warning("NWB export: the calibration does not say its world unit; the 3D points "
+                    "are written in unit \"unknown\". Pass world_unit= to name it.")
+    world_unit = _NWB_UNITS.get(world_unit, world_unit)
     if session_start_time is None:
         log.warning("NWB export: session_start_time not given; using the current time.")
         session_start_time = datetime.datetime.now(datetime.UTC)
@@ -251,7 +260,7 @@ def read_nwb(path: str | Path) -> dict:
         t (V, 3), distortion (V, 5) (NaN for cameras stored without calibration), nodes (N,),
         edges (N - 1, 2), unit (of the 3D points).
     """
-    pynwb, ndx_pose = _modules()
+    pynwb, ndx_pose = require_modules()
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: NWB file not found.")

@@ -8,7 +8,9 @@ Files in ``DIR``::
     silhouettes.npz  masks (V, T, H, W) bool, frame (T,) video frame indices
     backbone3d.csv   long format: frame, time, s (arc length from the base), x, y, z, valid,
                      error
-    run.json         config, versions, timings per stage (compile apart), per-frame flags
+    run.json         config, versions, camera names, units (the calibration's world unit of
+                     the 3D points, null when unknown), timings per stage (compile apart),
+                     per-frame flags
 """
 
 from __future__ import annotations
@@ -114,6 +116,7 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
         "config": config or {},
         "versions": _versions(),
         "cameras": list(result.names),
+        "units": result.units,
         "timings": result.timings,
         "frames": [{"frame": int(result.frame[t]), "valid": bool(result.valid_frames[t]),
                     "reasons": result.reasons[t]} for t in range(len(result.frame))],
@@ -201,7 +204,8 @@ def read_backbones(source) -> dict:
     arrays points3d (T, N, 3) world units, valid3d (T, N), reprojection_error (T, N) px,
     time (T,) s, frame (T,), points2d (V, T, N, 2) px, valid2d (V, T, N), plus ``names``
     (V camera names, calibration order; "cam0"… when the result has none, then ``named`` is
-    False) and ``run`` (run.json as a dict; {} when absent).
+    False), ``units`` (the world unit of points3d, None when unknown) and ``run`` (run.json as
+    a dict; {} when absent).
     """
     keys = ("points3d", "valid3d", "reprojection_error", "time", "frame", "points2d", "valid2d")
     folder = None
@@ -209,12 +213,13 @@ def read_backbones(source) -> dict:
         folder = Path(source)
         arrays = _read_backbone_files(folder)
         run = read_run(folder)
-        names = run.get("cameras")
+        names, units = run.get("cameras"), run.get("units")
     elif isinstance(source, dict):
         arrays, names, run = dict(source), source.get("names"), source.get("run", {})
+        units = source.get("units", (run or {}).get("units"))
     elif hasattr(source, "points3d"):
         arrays = {k: getattr(source, k) for k in keys}
-        names, run = getattr(source, "names", None), {}
+        names, run, units = getattr(source, "names", None), {}, getattr(source, "units", None)
     else:
         raise InputError(f"expected a result folder, a Result or read_result's dict; got "
                          f"{type(source).__name__}.")
@@ -232,4 +237,22 @@ def read_backbones(source) -> dict:
     if len(names) != V:
         raise InputError(f"{len(names)} camera names for {V} views in the result.")
     out["names"], out["run"] = names, run or {}
+    if units is not None and (not isinstance(units, str) or not units.strip()):
+        raise InputError(f"the result's units must be a unit such as \"mm\"; got {units!r}.")
+    out["units"] = units
     return out
+
+
+def points_unit(arrays: dict, given: str | None = None, rig=None) -> str:
+    """The unit of a result's 3D points for an export: ``given``, else the result's own
+    (read_backbones' ``units``: the calibration it was tracked with), else the ``rig``'s;
+    "unknown" when none says. An InputError when the result's and the rig's disagree."""
+    if given is not None:
+        if not isinstance(given, str) or not given.strip():
+            raise InputError(f"`world_unit` must be a unit such as \"mm\"; got {given!r}.")
+        return given.strip()
+    ours, theirs = arrays.get("units"), None if rig is None else rig.units
+    if ours and theirs and ours != theirs:
+        raise InputError(f"the calibration is in {theirs} but the result was tracked with one "
+                         f"in {ours}; give the calibration it was tracked with (or the unit).")
+    return ours or theirs or "unknown"

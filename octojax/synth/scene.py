@@ -134,7 +134,7 @@ def make_rig(
             else None
         cams.append(Camera.from_krt(K, R, t, distortion=d))
     return Rig.from_cameras(cams, names=[f"cam{v}" for v in range(views)],
-                            image_sizes=[size] * views)
+                            image_sizes=[size] * views, units="mm")
 
 
 # ----------------------------------------------------------------------------- textures

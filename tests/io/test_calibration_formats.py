@@ -79,7 +79,7 @@ def test_toml_roundtrip_is_exact(tmp_path, fmt, V):
 
 
 def test_octojax_file_layout(tmp_path):
-    rig = random_rig(2, sizes=False)
+    rig = random_rig(2, sizes=False).replace(units="mm")
     path = write_calibration(rig, tmp_path / "c.toml")
     text = path.read_text()
     assert text.startswith("#") and "rotation" in text.split("format")[0]
@@ -89,6 +89,30 @@ def test_octojax_file_layout(tmp_path):
     assert "size" not in cam and cam["name"] == "view B"
     assert np.shape(cam["matrix"]) == (3, 3) and len(cam["distortion"]) == 5
     assert read_calibration(path).image_sizes == (None, None)
+
+
+def test_units_are_read_written_and_kept_not_assumed(tmp_path):
+    rig = random_rig(2).replace(units="m")
+    assert read_calibration(write_calibration(rig, tmp_path / "m.toml")).units == "m"
+    # a rig that does not know its unit is not written as mm, nor read as mm
+    unknown = write_calibration(random_rig(2), tmp_path / "unknown.toml")
+    assert "units" not in tomllib.loads(unknown.read_text())
+    assert read_calibration(unknown).units is None
+    # formats without a unit field give None; image sizes merged keep the unit
+    for fmt, name in (("opencv", "c.yml"), ("anipose", "a.toml")):
+        assert read_calibration(write_calibration(rig, tmp_path / name, fmt)).units is None
+    sized = read_calibration(write_calibration(random_rig(2, sizes=False).replace(units="cm"),
+                                               tmp_path / "s.toml"), image_sizes=SIZES[:2])
+    assert sized.units == "cm" and sized.image_sizes == tuple(SIZES[:2])
+    for bad in ("", "  ", 3):
+        with pytest.raises(InputError, match="units"):
+            rig.replace(units=bad)
+    with pytest.raises(InputError, match=r"unknown field\(s\) \['unit'\]"):
+        rig.replace(unit="mm")
+    text = (tmp_path / "m.toml").read_text().replace('units = "m"', 'units = ""')
+    (tmp_path / "blank.toml").write_text(text)
+    with pytest.raises(InputError, match="field `units` must be a string"):
+        read_calibration(tmp_path / "blank.toml")
 
 
 def test_anipose_file_layout(tmp_path):

@@ -52,7 +52,7 @@ def make_rig() -> Rig:
                   jnp.asarray(rng.normal(0, 50, (V, 3)) + [0, 0, 1000]),
                   skew=jnp.asarray([0.5, -1.0]),
                   distortion=jnp.asarray(rng.normal(0, 0.03, (V, 5))))
-    return Rig(cams, NAMES, SIZES)
+    return Rig(cams, NAMES, SIZES, units="mm")
 
 
 def make_result() -> Result:
@@ -78,7 +78,7 @@ def make_result() -> Result:
                   time=(START + np.arange(T)) / FPS, frame=START + np.arange(T),
                   points2d=points2d, valid2d=valid2d, masks=np.zeros((V, T, 4, 4), bool),
                   flags2d=np.zeros((V, T), np.int32), flags3d=flags3d, reasons=reasons,
-                  names=NAMES)
+                  names=NAMES, units="mm")
 
 
 def expected(points, valid):
@@ -231,6 +231,7 @@ def test_missing_extra_says_what_to_install(monkeypatch, tmp_path, result, modul
 # -------------------------------------------------------------------------------- movement
 def test_movement_dataset_layout(result_dir, result):
     ds = to_movement_dataset(result_dir)
+    assert ds.attrs["space_unit"] == "mm"  # run.json's, the calibration's
     assert ds.position.dims == ("time", "space", "keypoints", "individuals")
     assert ds.confidence.dims == ("time", "keypoints", "individuals")
     assert list(ds.space.values) == ["x", "y", "z"] and list(ds.individuals.values) == ["arm"]
@@ -422,3 +423,41 @@ def test_csv_arc_length_nan_where_point_is_not(result_dir, result):
     finite = np.isfinite(result.points3d).all(axis=-1)
     np.testing.assert_array_equal(np.isfinite(s), finite)
     assert s[0, 0] == 0.0
+
+
+def test_exports_take_the_unit_of_the_calibration_never_assume_mm(tmp_path, result, rig, caplog):
+    from octojax.cli import main
+
+    metres = dataclasses.replace(result, units="m")
+    folder = tmp_path / "m"
+    write_result(metres, folder, {})
+    assert read_nwb(write_nwb(folder, tmp_path / "m.nwb", rig=rig.replace(units="m"),
+                              session_start_time=START_TIME))["unit"] == "meters"
+    assert to_movement_dataset(folder).attrs["space_unit"] == "m"
+    with pytest.raises(InputError, match="calibration is in mm but the result was tracked with "
+                                         "one in m"):
+        write_nwb(folder, tmp_path / "x.nwb", rig=rig, session_start_time=START_TIME)
+    # a calibration that does not say (OpenCV, DLT, anipose files): "unknown", with a warning
+    unknown = dataclasses.replace(result, units=None)
+    with caplog.at_level(logging.WARNING, logger="octojax.io.nwb"):
+        got = read_nwb(write_nwb(unknown, tmp_path / "u.nwb", rig=rig.replace(units=None),
+                                 session_start_time=START_TIME))
+    assert got["unit"] == "unknown" and "does not say its world unit" in caplog.text
+    assert to_movement_dataset(unknown).attrs["space_unit"] == "unknown"
+    # ... unless the user names it
+    write_result(unknown, tmp_path / "u", {})
+    assert main(["export", str(tmp_path / "u"), "--movement", str(tmp_path / "u.nc"),
+                 "--units", "cm"]) == 0
+    assert read_movement(tmp_path / "u.nc").attrs["space_unit"] == "cm"
+
+
+def test_export_checks_every_package_before_writing_a_file(result_dir, tmp_path, monkeypatch,
+                                                           capsys):
+    from octojax.cli import main
+
+    monkeypatch.setitem(sys.modules, "movement.io", None)  # movement not installed
+    assert main(["export", str(result_dir), "--nwb", str(tmp_path / "a.nwb"),
+                 "--session-start", START_TIME.isoformat(),
+                 "--movement", str(tmp_path / "a.nc")]) == 2
+    assert 'pip install "octojax[movement]"' in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # the NWB file was not written first
