@@ -45,9 +45,11 @@ settle: a bend just formed at the base or run out to the tip (with the defaults,
 than about L/4 to an end). These limits come from the noise; tests/test_analysis.py and
 experiments/eval_kinematics.py measure the accuracy on noisy and on tracked backbones.
 
-**Speeds** are central differences in time (one-sided at the first and last frame); a NaN
-value (a failed frame, a frame without a bend) makes its own and its neighbours' speeds NaN.
-The tip is each frame's last valid point, smoothed.
+**Speeds** are central differences in time (one-sided at the first and last frame; ``time``
+strictly increasing); a NaN value (a failed frame, a frame without a bend) makes its own and
+its neighbours' speeds NaN. The tip is each frame's last point, smoothed; a frame whose last
+(first) point is invalid counts as NaN for the tip (bend) speed, since another point of the arm
+would stand in for its tip (``s`` would start elsewhere).
 
 Pure JAX: jit-compatible (the public functions compile once per input shape), differentiable
 (finite gradients, also for straight curves).
@@ -60,14 +62,17 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from octojax.errors import InputError
+from octojax.geometry._checks import is_concrete
+from octojax.params import is_int
 
 #: Per-frame flag bits of :class:`Kinematics`.
 FLAGS = {
-    "no_curve": 1,  # fewer than ``degree + 2`` valid points: every output of the frame is NaN
+    "no_curve": 1,  # fewer than ``degree + 2`` distinct valid points: every output is NaN
     "gaps": 2,  # some points are invalid (NaN there; the fits bridge the gap)
     "no_bend": 4,  # the distal curvature is not clearly above the proximal one: no bend point
     "bend_at_end": 8,  # the bend is too near the base or the tip to be measured: NaN
@@ -119,8 +124,8 @@ class KinematicsParams(eqx.Module):
                 raise InputError(
                     f"KinematicsParams.{name} must be in (0, 1]; got {getattr(self, name)}."
                 )
-        if not 3 <= self.degree <= 5:
-            raise InputError(f"KinematicsParams.degree must be 3, 4 or 5; got {self.degree}.")
+        if not (is_int(self.degree) and 3 <= self.degree <= 5):
+            raise InputError(f"KinematicsParams.degree must be 3, 4 or 5; got {self.degree!r}.")
         for name in (
             "end_trim",
             "torsion_min_turning",
@@ -128,8 +133,10 @@ class KinematicsParams(eqx.Module):
             "bend_min_turning",
             "bend_min_ratio",
         ):
-            if not float(getattr(self, name)) >= 0.0:
-                raise InputError(f"KinematicsParams.{name} must be ≥ 0; got {getattr(self, name)}.")
+            if not 0.0 <= float(getattr(self, name)) < math.inf:
+                raise InputError(
+                    f"KinematicsParams.{name} must be finite and ≥ 0; got {getattr(self, name)}."
+                )
 
 
 class CurveFit(eqx.Module):
@@ -194,6 +201,27 @@ def _check_points(points, valid):
             )
         ok = ok & valid.astype(bool)
     return points, ok
+
+
+def _check_time(time):
+    """``time`` (T,) finite and strictly increasing (unless traced: its values are unknown)."""
+    if not is_concrete(time):
+        return
+    t = np.asarray(time)
+    if not np.all(np.isfinite(t)):
+        k = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise InputError(
+            f"`time` must be finite (s); got time[{k}] = {t[k]}. Mark a failed frame with NaN "
+            "points (or `valid`), not with its time."
+        )
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size:
+        k = int(back[0])
+        raise InputError(
+            f"`time` must be strictly increasing (s); got time[{k}] = {t[k]} and "
+            f"time[{k + 1}] = {t[k + 1]} (in {t.dtype}). Sort the frames by time and drop "
+            "repeated ones."
+        )
 
 
 def _batched(fn, *arrays, lead):
@@ -261,6 +289,11 @@ def _fit_one(points, ok, window, degree, bend_window):
     """One curve's :class:`CurveFit` and the bend window's tangents (N, 3)."""
     zeroed = jnp.where(ok[:, None], points, 0.0)
     n_ok = jnp.sum(ok)
+    # valid points that differ from the valid point before them: a failed frame written as
+    # zeros (all points at one place) has one, and no curve
+    i = jnp.arange(points.shape[0])
+    filled = zeroed[jnp.maximum(lax.cummax(jnp.where(ok, i, -1)), 0)]
+    n_distinct = jnp.sum(ok[1:] & jnp.any(jnp.diff(filled, axis=0) != 0, axis=-1)) + 1
 
     # Pass 1 in the raw chord length, pass 2 in the arc length of pass 1's smooth curve, pass
     # 3 the same with the bend window (one scan: the fit is compiled once).
@@ -278,7 +311,7 @@ def _fit_one(points, ok, window, degree, bend_window):
         step, p0, (factors.astype(points.dtype), jnp.array([True, False, False]))
     )
     derivs, slope, well = derivs[1], slope[2], well[1]
-    good = ok & well & (n_ok >= degree + 2)
+    good = ok & well & (n_ok >= degree + 2) & (n_distinct >= degree + 2)
     s, length = _filled_arc(jnp.where(good[:, None], derivs[0], 0.0), good)
     nan = jnp.asarray(jnp.nan, points.dtype)
     derivs = jnp.where(good[None, :, None], derivs, nan)
@@ -437,11 +470,13 @@ def _analyse(points, ok, params):
 
 @jax.jit
 def _over_time(fit, bend_s, bend_flags, time):
-    last = fit.s.shape[1] - 1 - jnp.argmax(fit.valid[:, ::-1], axis=1)  # the tip
-    tip = jnp.take_along_axis(fit.position, last[:, None, None], axis=1)[:, 0]
+    # the tip is the last point, and s starts at the first: where either is invalid, another
+    # point of the arm stands in for it, and the speeds there would compare different points
+    tip = jnp.where(fit.valid[:, -1:], fit.position[:, -1], jnp.nan)
     tip_velocity = time_derivative(tip, time)
+    moving = jnp.all(jnp.isfinite(tip_velocity), -1)
     tip_speed = jnp.where(
-        jnp.all(jnp.isfinite(tip_velocity), -1), _safe_norm(tip_velocity), jnp.nan
+        moving, _safe_norm(jnp.where(moving[:, None], tip_velocity, 0.0)), jnp.nan
     )
     no_curve = ~jnp.any(fit.valid, axis=1)
     gaps = jnp.any(~fit.valid, axis=1) & ~no_curve
@@ -450,7 +485,7 @@ def _over_time(fit, bend_s, bend_flags, time):
         | _bit(gaps, "gaps")
         | jnp.where(no_curve, jnp.int32(0), bend_flags)
     )
-    return time_derivative(bend_s, time), tip_speed, flags
+    return time_derivative(jnp.where(fit.valid[:, 0], bend_s, jnp.nan), time), tip_speed, flags
 
 
 # --- public kernels ------------------------------------------------------------------------
@@ -510,18 +545,22 @@ def time_derivative(x, time) -> Array:
 
     Central differences ``(x[t+1] − x[t−1]) / (time[t+1] − time[t−1])``, one-sided at the
     first and last frame; NaN where x[t] or a value the difference uses is NaN (and for T = 1).
+    ``time`` must be finite and strictly increasing (checked unless traced).
     """
     x, time = jnp.asarray(x), jnp.asarray(time)
     if time.ndim != 1 or x.ndim < 1 or x.shape[0] != time.shape[0]:
         raise InputError(
             f"`time` must have shape (T,) matching x's first axis; got {time.shape} and {x.shape}."
         )
+    _check_time(time)
     nxt = jnp.concatenate([x[1:], x[-1:]])
     prv = jnp.concatenate([x[:1], x[:-1]])
     tn = jnp.concatenate([time[1:], time[-1:]])
     tp = jnp.concatenate([time[:1], time[:-1]])
     dt = (tn - tp).reshape((-1,) + (1,) * (x.ndim - 1))
-    return jnp.where(jnp.isnan(x), jnp.nan, (nxt - prv) / jnp.where(dt != 0, dt, jnp.nan))
+    # a safe divisor (T = 1: dt = 0): a NaN one would make the gradients NaN too
+    dx = (nxt - prv) / jnp.where(dt != 0, dt, 1.0)
+    return jnp.where(jnp.isnan(x) | (dt == 0), jnp.nan, dx)
 
 
 def kinematics(points, time, valid=None, params: KinematicsParams | None = None) -> Kinematics:
@@ -538,6 +577,7 @@ def kinematics(points, time, valid=None, params: KinematicsParams | None = None)
     if time.shape != points.shape[:1]:
         raise InputError(f"`time` must have shape ({points.shape[0]},); got {time.shape}.")
     time = time.astype(points.dtype)
+    _check_time(time)  # as cast: float32 can merge time stamps (seconds since 1970 do)
     fit, kappa, tau, inner, (bend_s, bend_xyz, bend_flags) = _analyse(points, ok, params)
     bend_speed, tip_speed, flags = _over_time(fit, bend_s, bend_flags, time)
     return Kinematics(

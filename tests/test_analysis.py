@@ -318,3 +318,101 @@ def test_bad_inputs():
         KinematicsParams(degree=2)
     with pytest.raises(InputError, match="bend_min_ratio"):
         KinematicsParams(bend_min_ratio=-1.0)
+
+
+# --- edge cases ------------------------------------------------------------------------------
+
+
+def test_a_frame_of_coincident_points_is_no_curve(reach):
+    """A failed frame some tools write as zeros (every point at the origin) has no curve: it was
+    read as a 1e-10 mm arm with 90 finite curvatures, flagged only ``no_bend``, and gave its
+    neighbours tip speeds of ~3700 mm/s (true: ~150) and bend gradients of NaN."""
+    m, _, full = reach
+    pts = np.array(m.backbone)
+    pts[5] = 0.0
+    kin = kinematics(pts, m.time)
+    assert describe_flags(int(kin.flags[5])) == ["no_curve"]
+    assert np.isnan(kin.length[5]) and not np.asarray(kin.valid[5]).any()
+    assert np.all(np.isnan(np.asarray(kin.position[5]))) and np.isnan(kin.bend_s[5])
+    assert np.isnan(kin.tip_speed[4]) and np.isnan(kin.tip_speed[6])
+    others = np.setdiff1d(np.arange(40), [4, 5, 6])
+    np.testing.assert_allclose(kin.tip_speed[others], full.tip_speed[others], rtol=1e-9)
+
+    def f(x):
+        k = kinematics(x, m.time)
+        return jnp.nanmean(k.bend_s) + jnp.nanmean(k.tip_speed) + jnp.nanmean(k.bend_speed)
+
+    assert np.all(np.isfinite(np.asarray(jax.grad(f)(jnp.asarray(pts)))))
+
+
+@pytest.mark.parametrize("missing", [slice(0, 10), slice(85, 100)], ids=["base", "tip"])
+def test_speeds_need_the_base_and_the_tip(reach, missing):
+    """Without its base (or tip) a frame's ``s`` starts (its last valid point lies) elsewhere on
+    the arm: the unflagged neighbours' bend speed read −27 and 867 mm/s for 407 and 433 (base
+    missing), their tip speed 1035 for 630 mm/s (tip missing). Now NaN, as for a failed frame."""
+    m, _, full = reach
+    valid = np.ones(m.backbone.shape[:2], bool)
+    valid[18, missing] = False
+    kin = kinematics(m.backbone, m.time, valid)
+    assert kin.flags[18] & FLAGS["gaps"] and not (kin.flags[17] | kin.flags[19]) & FLAGS["gaps"]
+    speed = kin.bend_speed if missing.start == 0 else kin.tip_speed
+    assert np.all(np.isnan(np.asarray(speed[17:20])))
+    others = np.setdiff1d(np.arange(40), [17, 18, 19])
+    for name in ("bend_speed", "tip_speed"):
+        np.testing.assert_allclose(
+            getattr(kin, name)[others], getattr(full, name)[others], rtol=1e-9, err_msg=name
+        )
+
+
+def test_speed_gradients_finite_beside_nan_frames(reach):
+    """jax.grad of the mean tip speed was NaN at the frames two away from a failed frame (the
+    norm of a NaN velocity) and for a single frame (a difference over dt = 0)."""
+    m, _, _ = reach
+    pts = np.array(m.backbone)
+    pts[3] = np.nan
+
+    def f(x, time):
+        k = kinematics(x, time)
+        return jnp.nansum(k.tip_speed) + jnp.nansum(k.bend_speed)
+
+    g = np.asarray(jax.grad(f)(jnp.asarray(pts), m.time))
+    assert np.all(np.isfinite(g)) and np.abs(g[1]).max() > 0 and np.all(g[3] == 0)
+    g = np.asarray(jax.grad(f)(jnp.asarray(m.backbone[:1]), m.time[:1]))
+    assert np.all(g == 0)  # T = 1: no speed, no gradient
+
+
+def test_time_must_increase(reach):
+    """A repeated or reversed time stamp gave speeds twice too high and bend speeds of the
+    wrong sign, without a word; NaN time gave NaN speeds. (Under jit the values of ``time``
+    cannot be checked.)"""
+    m, _, _ = reach
+    for bad in ("repeated", "reversed", "nan"):
+        t = np.array(m.time)
+        if bad == "repeated":
+            t[10] = t[9]
+        elif bad == "reversed":
+            t = t[::-1].copy()
+        else:
+            t[10] = np.nan
+        with pytest.raises(InputError, match="time"):
+            kinematics(m.backbone, t)
+        with pytest.raises(InputError, match="time"):
+            time_derivative(m.backbone[:, -1], t)
+    assert np.isnan(time_derivative(np.ones(1), np.zeros(1))[0])  # T = 1: no derivative
+
+
+def test_parameters_out_of_range():
+    """degree 3.0 passed the check and crashed in ``range`` (TypeError); an infinite trim or
+    threshold was accepted and silently left no curvature, torsion or bend."""
+    with pytest.raises(InputError, match="degree"):
+        KinematicsParams(degree=3.0)
+    assert KinematicsParams(degree=5).degree == 5
+    for name in (
+        "end_trim",
+        "torsion_min_turning",
+        "bend_min_part",
+        "bend_min_turning",
+        "bend_min_ratio",
+    ):
+        with pytest.raises(InputError, match=name):
+            KinematicsParams(**{name: np.inf})
