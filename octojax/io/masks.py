@@ -9,15 +9,16 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.io.arrays import read_npz
-from octojax.io.images import expand_image_list
+from octojax.io.video import frame_files
 
 
 def read_masks(path: str | Path, frames: tuple[int, int] | None = None) -> np.ndarray:
     """One view's silhouettes → (T, H, W) bool.
 
-    ``path``: a folder of images (one per frame from the video's first, sorted by name;
-    nonzero = inside, all of one size), or an ``.npz`` holding ``masks`` (T, H, W) (or a
-    single array) and optionally ``frame`` (T,), the video frame of each mask (as ``octojax
+    ``path``: a folder of images (one per frame from the video's first, sorted by name with
+    numbers by value, as video frames are; nonzero = inside, all of one size), or an ``.npz``
+    holding ``masks`` (T, H, W) (or a single array; bool, integer, or floats that are all 0
+    or 1) and optionally ``frame`` (T,), the video frame of each mask (as ``octojax
     segment`` writes them; without it, mask k is video frame k). ``frames``: [start, stop) of
     the video frames to keep, counted like the video's.
     """
@@ -25,7 +26,7 @@ def read_masks(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
     if not path.exists():
         raise InputError(f"{path}: mask folder or file not found.")
     if path.is_dir():
-        files = expand_image_list(path)
+        files = frame_files(path)
         if frames is not None:
             if frames[1] > len(files):
                 raise InputError(f"{path}: {len(files)} mask images, but the frame range"
@@ -33,7 +34,7 @@ def read_masks(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
             files = files[frames[0]:frames[1]]
         out = []
         for f in files:
-            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)  # 16-bit
             if img is None:
                 raise InputError(f"{f}: not a readable mask image.")
             if out and img.shape != out[0].shape:
@@ -53,6 +54,10 @@ def read_masks(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
         raise InputError(f"{path}: holds {sorted(arrays)}; name the silhouettes `masks`.")
     if m.ndim != 3:
         raise InputError(f"{path}: masks must have shape (T, H, W); got {m.shape}.")
+    if np.issubdtype(m.dtype, np.floating) and not np.isin(m, (0.0, 1.0)).all():
+        raise InputError(f"{path}: `masks` holds values other than 0 and 1 ({m.dtype}, e.g. "
+                         "a network's probabilities), which would all count as inside; "
+                         "threshold them first (e.g. masks > 0.5).")
     if "frame" in arrays:
         return _by_frame(m, np.asarray(arrays["frame"]), frames, path).astype(bool)
     if frames is not None:

@@ -11,8 +11,8 @@ from octojax.errors import InputError
 
 def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
     """Read an (N, ncols) float table; comma or whitespace separated; a non-numeric first row
-    is a header and skipped; ``#`` lines are comments; a blank row (but for trailing ones),
-    blank cells or ``nan`` mark missing points (kept as NaN)."""
+    (after any ``#`` lines) is a header and skipped; ``#`` lines are comments; a blank row (but
+    for trailing ones), blank cells or ``nan`` mark missing points (kept as NaN)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: file not found.")
@@ -23,10 +23,12 @@ def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
     while lines and not lines[-1].strip():
         lines.pop()
     rows = []
+    first = True  # the first row but for comments: it may be a header
     for i, line in enumerate(lines):
         line = line.strip()
         if line.startswith("#"):
             continue
+        may_be_header, first = first, False
         if not line:
             rows.append([np.nan] * ncols)
             continue
@@ -34,7 +36,7 @@ def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
         try:
             vals = [float(c) if c else np.nan for c in cells]
         except ValueError:
-            if not rows and i == 0:
+            if may_be_header:
                 continue  # header
             raise InputError(f"{path}, line {i + 1}: not a number in {line!r}.") from None
         if len(vals) != ncols:

@@ -2,12 +2,14 @@
 
 Videos are written as FFV1 in an ``.avi`` container (lossless, byte-deterministic for
 identical input); image folders as zero-padded PNGs. Reading accepts any video OpenCV can
-decode, or a folder of images sorted by name.
+decode, or a folder of images sorted by name (numbers by value: ``img2`` before ``img10``).
 """
 
 from __future__ import annotations
 
 import math
+import numbers
+import re
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -16,6 +18,41 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.io.images import expand_image_list
+
+_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+
+
+def frame_files(folder: Path) -> list[Path]:
+    """The images of a frame folder in frame order: by name, the numbers in names by value
+    (``img2.png`` before ``img10.png``, as camera software that does not zero-pad names
+    them). Multi-page TIFFs, whose pages past the first would be dropped, are refused."""
+    paths = sorted(expand_image_list(folder), key=lambda p: [  # digit runs at odd places
+        int(t) if k % 2 else t for k, t in enumerate(re.split(r"(\d+)", p.name))])
+    for p in paths:
+        if p.suffix.lower() in {".tif", ".tiff"}:
+            _refuse_tiff_stack(p)
+    return paths
+
+
+def _refuse_tiff_stack(path: Path) -> None:
+    pages = cv2.imcount(str(path))
+    if pages > 1:
+        raise InputError(
+            f"{path}: a multi-page TIFF ({pages} pages); octojax reads one frame per image "
+            "file, so save the stack as an image sequence (Fiji: File > Save As > Image "
+            "Sequence) and give that folder."
+        )
+
+
+def _refuse_image_file(path: Path) -> None:
+    """FFmpeg opens a lone image as a 1-frame video at an invented 25 fps."""
+    if path.suffix.lower() in _IMAGE_SUFFIXES:
+        if path.suffix.lower() in {".tif", ".tiff"}:
+            _refuse_tiff_stack(path)
+        raise InputError(
+            f"{path}: an image file, not a video; give the folder that holds the frames "
+            "(one image per frame)."
+        )
 
 
 def _to_uint8(frames: np.ndarray, what: str) -> np.ndarray:
@@ -60,10 +97,16 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
         raise InputError(
             f"{path}: write_video writes FFV1 in an .avi container; use a .avi suffix."
         )
-    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+    if not (isinstance(fps, numbers.Real) and math.isfinite(fps) and fps > 0):
         raise InputError(f"{path}: fps must be a positive number, got {fps!r}.")
     data = _to_uint8(frames, str(path))
     _, h, w = data.shape
+    if h % 2 or w % 2:  # OpenCV's FFmpeg writer would drop the last column/row
+        raise InputError(
+            f"{path}: frames of {w}x{h} pixels; OpenCV writes videos of even width and height "
+            "only (it would drop the last column or row), so crop or pad the frames by one "
+            "pixel, or write an image folder (write_image_folder)."
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), float(fps), (w, h),
                              isColor=False)
@@ -75,8 +118,11 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     try:
         for frame in data:
             writer.write(frame)
-    finally:
+    except BaseException:  # a shorter video would look complete
         writer.release()
+        path.unlink(missing_ok=True)
+        raise
+    writer.release()
     return path
 
 
@@ -129,7 +175,9 @@ def write_image_folder(folder: str | Path, frames: np.ndarray, prefix: str = "fr
     frames : (T, H, W) array
         Float in [0, 1] (quantised as in :func:`write_video`) or uint8.
     prefix : str
-        File name prefix; the index is zero-padded to at least 4 digits.
+        File name prefix; the index is zero-padded to at least 4 digits. Images of an
+        earlier write (``{prefix}<digits>.png``) that these frames do not replace are removed,
+        so that the folder holds these frames only.
 
     Returns
     -------
@@ -140,6 +188,11 @@ def write_image_folder(folder: str | Path, frames: np.ndarray, prefix: str = "fr
     data = _to_uint8(frames, str(folder))
     folder.mkdir(parents=True, exist_ok=True)
     digits = max(4, len(str(len(data) - 1)))
+    names = {f"{prefix}{i:0{digits}d}.png" for i in range(len(data))}
+    earlier = re.compile(re.escape(prefix) + r"\d+\.png")
+    for old in folder.iterdir():
+        if old.name not in names and earlier.fullmatch(old.name) and old.is_file():
+            old.unlink()
     for i, frame in enumerate(data):
         out = folder / f"{prefix}{i:0{digits}d}.png"
         if not cv2.imwrite(str(out), frame):
@@ -162,6 +215,12 @@ def _to_gray_float(img: np.ndarray, where: str) -> np.ndarray:
     if img.dtype == np.uint16:
         return img.astype(np.float32) / np.float32(65535.0)
     if np.issubdtype(img.dtype, np.floating):
+        top = float(np.nanmax(img)) if img.size else 0.0
+        if top > 1.0 + 1e-6:  # raw counts: clipping would make the frame white
+            raise InputError(
+                f"{where}: floating-point pixels up to {top:g}; float images must hold "
+                "intensities in [0, 1]; rescale them, or save 8- or 16-bit images."
+            )
         return np.clip(img.astype(np.float32), 0.0, 1.0)
     raise InputError(f"{where}: unsupported pixel type {img.dtype}; convert to 8 or 16 bit.")
 
@@ -188,7 +247,8 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
     ----------
     path : str or Path
         A video file OpenCV can decode, or a folder of images (png/jpg/jpeg/bmp/tif/tiff,
-        sorted by name). Colour frames are converted to gray.
+        one per frame, sorted by name with numbers by value). Colour frames are converted
+        to gray.
     frames : (start, stop), optional
         Half-open frame range to read; default all frames.
 
@@ -199,7 +259,7 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
     """
     path = Path(path)
     if path.is_dir():
-        paths = expand_image_list(path)
+        paths = frame_files(path)
         start, stop = _check_range(frames, len(paths), str(path))
         out = []
         for p in paths[start:stop]:
@@ -217,6 +277,7 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
         return np.stack(out)
     if not path.is_file():
         raise InputError(f"{path}: file or folder not found.")
+    _refuse_image_file(path)
     cap = _open_capture(path)
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -225,7 +286,9 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
                 f"{path}: the video does not report its frame count, so frames={frames!r} "
                 "cannot be checked; read all frames and slice instead."
             )
-        start, stop = _check_range(frames, n, str(path)) if n > 0 else (0, None)
+        # all frames: read to the end, not to the reported count, which some containers
+        # give too low (an OpenDML .avi over 1 GB counts its first part only)
+        start, stop = _check_range(frames, n, str(path)) if frames is not None else (0, None)
         for i in range(start):
             if not cap.grab():
                 raise InputError(f"{path}: frame {i} could not be decoded.")
@@ -234,7 +297,7 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
         while stop is None or i < stop:
             ok, img = cap.read()
             if not ok:
-                if stop is None:
+                if stop is None and i >= n:
                     break
                 raise InputError(
                     f"{path}: frame {i} could not be decoded (the file reports {n} frames); "
@@ -278,13 +341,14 @@ def video_info(path: str | Path) -> tuple[int, int, int, float | None]:
     """
     path = Path(path)
     if path.is_dir():
-        paths = expand_image_list(path)
+        paths = frame_files(path)
         img = cv2.imread(str(paths[0]), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise InputError(f"{paths[0]}: not a readable image (OpenCV could not decode it).")
         return len(paths), int(img.shape[1]), int(img.shape[0]), None
     if not path.is_file():
         raise InputError(f"{path}: file or folder not found.")
+    _refuse_image_file(path)
     cap = _open_capture(path)
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
