@@ -7,7 +7,8 @@ manifest CSV with a ``config`` column (paths relative to the CSV's folder) and a
 writes ``OUT/<name>/`` exactly as ``octojax track`` does (:func:`track_config`, the command's
 own code path), plus ``evaluation.json`` when a ground truth ``truth.npz`` lies beside the
 config, and last ``done.json``, the marker of a completed result. ``OUT/summary.csv`` has one
-row per recording (:data:`SUMMARY_COLUMNS`) and is rewritten as each one finishes.
+row per recording (:data:`SUMMARY_COLUMNS`), written before any work with "pending" rows and
+rewritten as each one finishes.
 
 Where the tasks run:
 
@@ -100,7 +101,8 @@ class BatchRecord:
     """What became of one recording; one row of ``summary.csv``.
 
     status : "ok" (tracked now), "skipped" (a completed result was already there; the figures
-    are that run's) or "failed" (``error`` says why, ``traceback`` where). frames,
+    are that run's), "failed" (``error`` says why, ``traceback`` where) or, in the summary of
+    a batch still running or interrupted, "pending" (not finished). frames,
     valid_frames : frames tracked and those with a 3D backbone. accuracy : the
     :data:`SUMMARY_COLUMNS` accuracy figures against ``truth.npz`` beside the config (world
     units, % of the true arm length), empty without a truth. wall_s : seconds for the whole
@@ -444,14 +446,18 @@ def run_batch(
         _import_distributed()  # a clear message before any work
     out.mkdir(parents=True, exist_ok=True)
 
-    records: list[BatchRecord | None] = [None] * len(items)
+    # every row from the start, "pending" until its recording finishes: the summary of an
+    # earlier batch in OUT never stands for this one's
+    done = [None if force else _completed(item, out) for item in items]
+    records = [BatchRecord(item.name, item.config, "pending") for item in items]
+    _write_summary(out / SUMMARY, records)
     count = 0
 
     def report(i: int, record: BatchRecord) -> None:
         nonlocal count
         records[i] = record
         count += 1
-        _write_summary(out / SUMMARY, [r for r in records if r is not None])
+        _write_summary(out / SUMMARY, records)
         if on_record is not None:
             on_record(record)
         if progress is not None:
@@ -461,9 +467,8 @@ def run_batch(
         progress("recordings", 0, len(items))
     pending = []
     for i, item in enumerate(items):
-        done = None if force else _completed(item, out)
-        if done is not None:
-            report(i, done)
+        if done[i] is not None:
+            report(i, done[i])
         else:
             pending.append((i, item))
     if pending:

@@ -163,8 +163,11 @@ def test_cli_local_manifest_force_and_an_interrupted_run(dataset, tmp_path, caps
 
     # killed after the result files but before the marker: not taken as complete
     (out / "first" / DONE).unlink()
-    records = run_batch(manifest, out, pictures=False)
+    seen = []  # the summary as each recording finishes: this batch's rows, not the last one's
+    records = run_batch(manifest, out, pictures=False,
+                        on_record=lambda r: seen.append([x["status"] for x in _summary(out)[1]]))
     assert [r.status for r in records] == ["ok", "failed"]
+    assert seen == [["ok", "pending"], ["ok", "failed"]]
     assert (out / "first" / DONE).is_file()
     (out / "first" / DONE).write_text('{"status": "o')  # a marker cut short
     assert run_batch(manifest, out, pictures=False)[0].status == "ok"
