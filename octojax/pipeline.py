@@ -27,7 +27,7 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.geometry import Rig
-from octojax.io.config import Config, ViewAnnotation, load_config
+from octojax.io.config import Config, ViewAnnotation, check_clicks, load_config
 from octojax.io.results import write_result
 from octojax.io.timing import StageTimer
 from octojax.reconstruct import FLAGS as FLAGS3D
@@ -134,12 +134,7 @@ def check_annotations(annotations, masks: np.ndarray, names, start: int = 0) -> 
         raise InputError(f"{len(annotations)} annotations for {V} views; give one per view.")
     for v, note in enumerate(annotations):
         who = f"annotation[{v}] ({names[v]})"
-        for x, y, f in np.asarray(note.clicks, float).reshape(-1, 3):
-            if not (0 <= x < W and 0 <= y < H):
-                raise InputError(f"{who}: click ({x:g}, {y:g}) lies outside the {W}×{H} image.")
-            if not start <= np.round(f) <= start + T - 1:  # a click is in one frame
-                raise InputError(f"{who}: click frame {f:g} lies outside the frames "
-                                 f"[{start}, {start + T}).")
+        check_clicks(who, note.clicks, (W, H), start, T)
         union = np.any(masks[v], axis=0)
         for kind in ("proximal_polygon", "distal_polygon"):
             poly = np.asarray(getattr(note, kind), float)

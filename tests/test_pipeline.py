@@ -134,6 +134,9 @@ def _cam1_at_30_fps(doc, scene):
      "outside the 640×480 image"),
     (lambda d, s: d["annotation"][0].__setitem__("clicks", [[100.0, 10.0, 7]]),
      "outside the frames"),
+    # past the last pixel centre: once let through, then refused by the segmentation unnamed
+    (lambda d, s: d["annotation"][0].__setitem__("clicks", [[639.5, 10.0, 1]]),
+     "annotation[0] (cam0): click (639.5, 10) lies outside the 640×480 image (x in 0–639"),
     (lambda d, s: d["annotation"][0].__setitem__(
         "distal_polygon", [[1.0, 1.0], [30.0, 1.0], [30.0, 30.0]]), "does not overlap"),
     (lambda d, s: (d.remove("segmentation"), d["annotation"][1].remove("clicks")),

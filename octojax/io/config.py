@@ -103,6 +103,20 @@ def point_rows(a, nd: int = 2) -> list[list[float]]:
     return [[round(float(v), nd) for v in row] for row in np.asarray(a, float)]
 
 
+def check_clicks(who: str, clicks, size: tuple[int, int], start: int, T: int) -> None:
+    """One view's clicks (K, 3) = (x, y, frame) → an InputError naming ``who`` unless each
+    lies on the W×H image's pixel centres' span, 0 ≤ x ≤ W − 1 and 0 ≤ y ≤ H − 1 (as the
+    segmentation takes them), in a frame of [start, start + T) once rounded."""
+    W, H = size
+    for x, y, f in np.asarray(clicks, float).reshape(-1, 3):
+        if not (0 <= x <= W - 1 and 0 <= y <= H - 1):  # NaN fails too
+            raise InputError(f"{who}: click ({x:g}, {y:g}) lies outside the {W}×{H} image "
+                             f"(x in 0–{W - 1}, y in 0–{H - 1}).")
+        if not start <= np.round(f) <= start + T - 1:  # a click is in one frame
+            raise InputError(f"{who}: click frame {f:g} lies outside the frames "
+                             f"[{start}, {start + T}).")
+
+
 def _stage_keys(cls) -> dict[str, type]:
     """Field name → Python type of a stage's parameter class (equinox module)."""
     out = {}

@@ -26,7 +26,7 @@ import numpy as np
 import tomlkit
 
 from octojax.errors import InputError
-from octojax.io.config import point_rows
+from octojax.io.config import check_clicks, point_rows
 
 
 @dataclass
@@ -386,15 +386,7 @@ class AnnotationSession:
         return self.state(v)
 
     def _check_clicks(self, view: View, clicks: np.ndarray) -> None:
-        W, H = view.size
-        T = view.video.shape[0]
-        for x, y, f in clicks:
-            if not (0 <= x <= W - 1 and 0 <= y <= H - 1):
-                raise InputError(f"{view.name}: click ({x:g}, {y:g}) lies outside the {W}×{H} "
-                                 "image.")
-            if not view.start <= np.round(f) <= view.start + T - 1:  # a click is in one frame
-                raise InputError(f"{view.name}: click frame {f:g} lies outside the frames "
-                                 f"[{view.start}, {view.start + T}).")
+        check_clicks(view.name, clicks, view.size, view.start, view.video.shape[0])
 
     def toggle(self, v: int, x: float, y: float, frame: int) -> dict:
         """A click on the segment under (x, y) in ``frame`` at the current level: remove the
