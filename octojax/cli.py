@@ -460,6 +460,23 @@ def _check_can_store_distortion(args) -> None:
                          f"write a .toml (or .yml/.xml) file instead{alternative}.")
 
 
+_INTRINSICS_HEADER = ("focal fx, fy (px)", "principal cx, cy (px)")
+
+
+def _intrinsics_cells(name: str, camera, std, rms) -> tuple[str, str]:
+    """A calibrated camera's K with its standard errors, as two table cells; a warning when
+    a standard error passes UNCERTAIN_INTRINSICS of the focal length."""
+    f, c, std = (np.asarray(a, float) for a in (camera.focal, camera.principal, std))
+    if not np.all(std <= UNCERTAIN_INTRINSICS * f.mean()):
+        log.warning("camera %s: these marks leave its intrinsics uncertain (standard errors "
+                    "fx ± %.0f, fy ± %.0f, cx ± %.0f, cy ± %.0f px at an RMS of %.2f px): a "
+                    "small RMS does not make K right. Use marks (an object, or board poses) "
+                    "that span the working volume in depth and fill the view, or more of them",
+                    name, *std, float(rms))
+    return (f"{f[0]:.1f} ± {std[0]:.1f}, {f[1]:.1f} ± {std[1]:.1f}",
+            f"{c[0]:.1f} ± {std[2]:.1f}, {c[1]:.1f} ± {std[3]:.1f}")
+
+
 def _write_and_report(rig, rms_rows, args, extra_header: tuple = ()) -> int:
     from octojax.geometry import distortion_folds_inside
     from octojax.io import write_calibration
@@ -489,11 +506,13 @@ def cmd_calibrate_checkerboard(args) -> int:
     units = args.units or ("squares" if args.square is None else "mm")
     res = calibrate_checkerboard(images, board=args.board, square_size=square, names=names)
     rows = [(res.rig.names[v], f"{int(res.found[v].sum())}/{res.found.shape[1]}",
-             f"{res.rms[v]:.4f}") for v in range(len(res.rig))]
+             f"{res.rms[v]:.4f}", *_intrinsics_cells(res.rig.names[v], res.rig[v],
+                                                     res.intrinsics_std[v], res.rms[v]))
+            for v in range(len(res.rig))]
     for v in range(1, len(res.rig)):
         log.info("stereo RMS %s–%s: %.4f px", res.rig.names[0], res.rig.names[v],
                  res.stereo_rms[v])
-    return _write_and_report(res.rig.replace(units=units), rows, args)
+    return _write_and_report(res.rig.replace(units=units), rows, args, _INTRINSICS_HEADER)
 
 
 def _read_markers(world_csv, image_csvs, n_cameras: int | None = None) -> dict:
@@ -539,21 +558,12 @@ def cmd_calibrate_object(args) -> int:
         fit = fit_camera(world[ok], image[ok], distortion=args.distortion)
         fits.append(fit)
         name = f"cam{v}" if names is None else names[v]
-        f, c, std = (np.asarray(a, float) for a in (fit.camera.focal, fit.camera.principal,
-                                                     fit.intrinsics_std))
         rows.append((name, f"{int(ok.sum())}/{len(ok)}", f"{float(fit.rms):.4f}",
-                     f"{f[0]:.1f} ± {std[0]:.1f}, {f[1]:.1f} ± {std[1]:.1f}",
-                     f"{c[0]:.1f} ± {std[2]:.1f}, {c[1]:.1f} ± {std[3]:.1f}"))
-        if not np.all(std <= UNCERTAIN_INTRINSICS * f.mean()):
-            log.warning("camera %s: these marks leave its intrinsics uncertain (standard errors "
-                        "fx ± %.0f, fy ± %.0f, cx ± %.0f, cy ± %.0f px at an RMS of %.2f px): "
-                        "a small RMS does not make K right. Use an object whose points span the "
-                        "working volume in depth and fill the view, or more marks", name, *std,
-                        float(fit.rms))
+                     *_intrinsics_cells(name, fit.camera, fit.intrinsics_std, fit.rms)))
     sizes = [args.image_size] * len(fits) if args.image_size else None
     rig = Rig.from_cameras([f.camera for f in fits], names=names, image_sizes=sizes,
                            units=args.units or "mm")
-    return _write_and_report(rig, rows, args, ("focal fx, fy (px)", "principal cx, cy (px)"))
+    return _write_and_report(rig, rows, args, _INTRINSICS_HEADER)
 
 
 def build_parser() -> argparse.ArgumentParser:

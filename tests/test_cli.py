@@ -22,8 +22,9 @@ def test_calibrate_checkerboard_writes_file(shared_data, tmp_path, capsys):
     assert rc == 0
     printed = capsys.readouterr().out
     assert "left" in printed and "13/13" in printed
+    assert "536.1 ± 0.9" in printed  # fx of the left camera and OpenCV's standard error
     rig = read_calibration(out)
-    assert rig.names == ("left", "right")
+    assert rig.names == ("left", "right") and rig.units is None  # OpenCV files hold no unit
     assert np.asarray(rig.cameras.translation[1])[0] == pytest.approx(-3.34, rel=0.01)
 
 

@@ -88,6 +88,10 @@ class CheckerboardCalibration:
         RMS of ``cv2.stereoCalibrate`` of camera v with camera 0 (0 for camera 0).
     found : (V, n_images) bool array
         Which boards were detected.
+    intrinsics_std : (V, 4) array
+        Standard errors of fx, fy, cx, cy (pixels) that ``cv2.calibrateCameraExtended``
+        estimates for each camera's fit, as :class:`~octojax.geometry.refine.CameraFit` does
+        for a calibration object.
     """
 
     rig: Rig
@@ -95,6 +99,7 @@ class CheckerboardCalibration:
     rms_opencv: np.ndarray
     stereo_rms: np.ndarray
     found: np.ndarray
+    intrinsics_std: np.ndarray
 
 
 def calibrate_checkerboard(
@@ -158,13 +163,14 @@ def calibrate_checkerboard(
         corners.append(cv_list)
         sizes.append((shape[1], shape[0]))
 
-    Ks, Ds, rms_cv, rms_ours = [], [], [], []
+    Ks, Ds, rms_cv, rms_ours, stds = [], [], [], [], []
     for v in range(V):
         idx = np.flatnonzero(found[v])
         img_pts = [corners[v][k].astype(np.float32)[:, None, :] for k in idx]
-        rms, K, D, rvecs, tvecs = cv2.calibrateCamera(
+        rms, K, D, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(
             [obj] * len(idx), img_pts, sizes[v], None, None
         )
+        stds.append(np.asarray(std, float).ravel()[:4])
         Ks.append(K)
         Ds.append(D.ravel()[:5])
         rms_cv.append(rms)
@@ -194,7 +200,7 @@ def calibrate_checkerboard(
     ]
     rig = Rig.from_cameras(cams, names=names, image_sizes=sizes)
     return CheckerboardCalibration(rig, np.array(rms_ours), np.array(rms_cv),
-                                   np.array(stereo_rms), found)
+                                   np.array(stereo_rms), found, np.stack(stds))
 
 
 def _rms_with_octojax(K, D, rvecs, tvecs, obj, img_pts) -> float:
