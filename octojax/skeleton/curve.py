@@ -14,8 +14,11 @@ from jaxtyping import Array, Bool, Float
 
 
 def arc_length(curve: Float[Array, "n D"], valid: Bool[Array, " n"] | None = None):
-    """Cumulative arc length (n,) along a polyline (n, D); invalid points add no length."""
-    seg = jnp.linalg.norm(jnp.diff(curve, axis=0), axis=-1)
+    """Cumulative arc length (n,) along a polyline (n, D); invalid points add no length.
+    A repeated point (a zero-length step) has gradient 0, not NaN (double ``where``)."""
+    d2 = jnp.sum(jnp.diff(curve, axis=0) ** 2, axis=-1)
+    zero = d2 == 0
+    seg = jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, d2)))
     if valid is not None:
         seg = jnp.where(valid[1:] & valid[:-1], seg, 0.0)
     return jnp.concatenate([jnp.zeros((1,), seg.dtype), jnp.cumsum(seg)])

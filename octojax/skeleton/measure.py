@@ -28,10 +28,21 @@ def _central(f):
     return fx, fy
 
 
-@jax.jit
 def skeletal_measure(U: Float[Array, "H W"], grad_floor: float = 1e-6):
-    """κ and κ̃ of a Poisson solution U (H, W) → (kappa (H, W), kappa_tilde (H, W))."""
-    U = jnp.asarray(U)
+    """κ and κ̃ of a Poisson solution U (H, W) → (kappa (H, W), kappa_tilde (H, W)).
+    ``grad_floor``: finite and > 0 (checked unless traced)."""
+    if not isinstance(grad_floor, jax.core.Tracer) and not 0 < grad_floor < math.inf:
+        raise InputError("`grad_floor` (the floor of |∇U| in the skeletal measure) must be "
+                         f"finite and > 0; got {grad_floor!r}.")
+    return _skeletal_measure(U, grad_floor)
+
+
+@jax.jit
+def _skeletal_measure(U, grad_floor):
+    # U is 0 beyond the grid (the solve's boundary condition): working on one ring of those
+    # zeros gives the normals just outside the border, so a mask touching the border gets the
+    # κ it would get inside a larger image.
+    U = jnp.pad(jnp.asarray(U), 1)
     ux, uy = _central(U)
     g2 = ux * ux + uy * uy
     small = g2 < grad_floor * grad_floor
@@ -40,7 +51,8 @@ def skeletal_measure(U: Float[Array, "H W"], grad_floor: float = 1e-6):
     nx, ny = ux / g, uy / g
     dnx, _ = _central(nx)
     _, dny = _central(ny)
-    kappa = -(dnx + dny)
+    U, g = U[1:-1, 1:-1], g[1:-1, 1:-1]
+    kappa = -(dnx + dny)[1:-1, 1:-1]
     inside = U > 0
     kappa = jnp.where(inside, kappa, 0.0)
     kappa_tilde = jnp.where(inside, U * kappa / g, 0.0)
@@ -58,19 +70,25 @@ def ridge_maxima(U: Float[Array, "H W"], kappa_tilde: Float[Array, "H W"]) -> Bo
     """
     U = jnp.asarray(U)
     kt = jnp.asarray(kappa_tilde)
-    ux, uy = _central(U)
+    ux, uy = _central(jnp.pad(U, 1))  # one ring of U's zeros, as in skeletal_measure
     uxx, uxy = _central(ux)
     _, uyy = _central(uy)
     half_trace = 0.5 * (uxx + uyy)
     disc = jnp.sqrt(jnp.maximum(half_trace**2 - (uxx * uyy - uxy * uxy), 0.0))
     lam = half_trace - disc  # most negative eigenvalue
-    vx, vy = uxy, lam - uxx
+    # From the row of H − λI with the larger entries (λ ≤ min(uxx, uyy), so the first row
+    # when uxx ≥ uyy): with uxy = 0 and λ ≈ uxx (across a vertical strip) the first row's
+    # (uxy, λ − uxx) is float32 rounding noise.
+    first = uxx >= uyy
+    vx = jnp.where(first, uxy, lam - uyy)
+    vy = jnp.where(first, lam - uxx, uxy)
     n2 = vx * vx + vy * vy
-    degenerate = n2 < 1e-24  # isotropic or axis-aligned: use an axis
+    degenerate = n2 < 1e-24  # isotropic (a double eigenvalue) or flat: use an axis
     n = jnp.sqrt(jnp.where(degenerate, 1.0, n2))
     axis_x = jnp.abs(uxx) >= jnp.abs(uyy)  # the axis of stronger (negative) curvature
     vx = jnp.where(degenerate, jnp.where(axis_x, 1.0, 0.0), vx / n)
     vy = jnp.where(degenerate, jnp.where(axis_x, 0.0, 1.0), vy / n)
+    vx, vy = vx[1:-1, 1:-1], vy[1:-1, 1:-1]
     yy, xx = jnp.mgrid[0 : U.shape[0], 0 : U.shape[1]].astype(U.dtype)
     ahead = jax.scipy.ndimage.map_coordinates(kt, [yy + vy, xx + vx], order=1, mode="constant")
     behind = jax.scipy.ndimage.map_coordinates(kt, [yy - vy, xx - vx], order=1,
@@ -88,7 +106,10 @@ def skeletal_points(
 
     With ``U`` (the Poisson solution), only the crest of that region is kept
     (:func:`ridge_maxima`), so the points lie on the medial ridge. Returns (H, W) bool.
+    ``threshold`` is checked (:func:`check_threshold`) unless traced.
     """
+    if not isinstance(threshold, jax.core.Tracer):
+        check_threshold(threshold)
     points = (jnp.asarray(kappa_tilde) > threshold) & (jnp.asarray(mask) > 0)
     if U is not None:
         points = points & ridge_maxima(U, kappa_tilde)

@@ -438,7 +438,7 @@ def solve_poisson(
 
     Parameters
     ----------
-    mask : (H, W) bool or float in [0, 1]
+    mask : (H, W) bool, integer (nonzero is inside) or float in [0, 1]
         The silhouette (a soft mask is allowed: the solution is differentiable in it).
     params : PoissonParams (default: ``PoissonParams()``)
     window : (h, w), static
@@ -453,7 +453,8 @@ def solve_poisson(
     """
     params = PoissonParams() if params is None else params
     m = jnp.asarray(mask)
-    m = m.astype(jnp.float32) if not jnp.issubdtype(m.dtype, jnp.floating) else m
+    # bool or integer (e.g. 0/255): nonzero is inside
+    m = (m != 0).astype(jnp.float32) if not jnp.issubdtype(m.dtype, jnp.floating) else m
     H, W = m.shape
     block = 2 ** (params.levels - 1)
     if window is None:
@@ -499,6 +500,11 @@ def solve_poisson_stack(masks, params: PoissonParams | None = None,
     masks = np.asarray(masks)
     if masks.ndim < 2:
         raise InputError(f"`masks` must have shape (..., H, W); got {masks.shape}.")
+    if np.issubdtype(masks.dtype, np.integer):
+        masks = masks != 0  # e.g. 0/255 images: nonzero is inside
+    elif np.issubdtype(masks.dtype, np.floating) and not np.all((masks >= 0) & (masks <= 1)):
+        raise InputError("float `masks` must lie in [0, 1] with no NaN (bool or integer masks: "
+                         "nonzero is inside).")
     if batch not in ("auto", "vmap", "map"):
         raise InputError(f"`batch` must be 'auto', 'vmap' or 'map'; got {batch!r}.")
     if max_groups < 1:

@@ -1,5 +1,6 @@
 """Smoothing spline and arc-length resampling (paper §3.2.2 output)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -37,3 +38,18 @@ def test_smoothing_spline_removes_pixel_noise():
     rms_raw = np.sqrt(np.mean(np.sum((noisy[:350] - truth[:350]) ** 2, -1)))
     rms_fit = np.sqrt(np.mean(np.sum((fit - truth[:350]) ** 2, -1)))
     assert rms_fit < 0.5 * rms_raw
+
+
+def test_arc_length_gradients_with_repeated_points():
+    # repeated points (a curve padded with its last point, a spline that stalls) have
+    # zero-length steps: the norm's gradient there was 0/0 = NaN
+    curve = jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 1.0], [3.0, 1.0]])
+    valid = jnp.array([True, True, True, True, True, False])
+    g = jax.grad(lambda c: arc_length(c, valid)[-1])(curve)
+    # each copy moves one neighbouring step's end; the zero step itself adds 0 (a subgradient)
+    np.testing.assert_allclose(np.asarray(g[1:3]), [[1.0, 0.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(np.asarray(g[0]), [-1.0, 0.0])
+    np.testing.assert_allclose(np.asarray(g[-1]), 0.0)
+    g = jax.grad(lambda c: jnp.sum(resample_by_arc_length(c, 7) ** 2))(curve)
+    assert np.all(np.isfinite(np.asarray(g)))
+    np.testing.assert_allclose(np.asarray(arc_length(curve)), [0, 1, 1, 2, 2 + 2**0.5, 2 + 2**0.5])
