@@ -3,7 +3,7 @@
 :func:`thin` reduces each group of adjacent points to a one-pixel-wide, 8-connected stroke
 (Guo & Hall 1989, algorithm A1, the rule ``skimage.morphology.thin`` implements; equal to it,
 tested). :func:`prune` cuts branches shorter than a length at junctions and removes strokes
-shorter than it (the classic prune: peel end points, then regrow the surviving ends inside the
+shorter than twice it (peeled from both ends; the classic prune: peel end points, then regrow the surviving ends inside the
 original strokes; Gonzalez & Woods, *Digital Image Processing*, §9.5.8). Both are JAX kernels on
 one (H, W) bool image, jit- and vmap-compatible.
 
