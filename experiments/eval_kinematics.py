@@ -140,9 +140,11 @@ def demo_rows(out, frames, seed, reuse):
     )
     tip = np.linalg.norm(np.gradient(m.backbone[frame, -1], m.time[frame], axis=0), axis=-1)
     dt = np.asarray(kin.tip_speed) - tip
+    has = np.isfinite(dt)  # NaN beside a frame without a 3D backbone or its tip point
     print(
-        f"tip speed error: median {np.median(np.abs(dt)):.1f} mm/s, max {np.abs(dt).max():.1f}"
-        f" mm/s (peak true {tip.max():.0f} mm/s)"
+        f"tip speed error over {has.sum()} of {len(dt)} frames with a tip speed: median "
+        f"{np.median(np.abs(dt[has])):.1f} mm/s, max {np.abs(dt[has]).max():.1f} mm/s (peak "
+        f"true {tip.max():.0f} mm/s)"
     )
 
 
