@@ -121,7 +121,11 @@ def check_threshold(threshold) -> None:
     κ̃ has the sign of the level sets' curvature: > 0 from the medial ridge out to the rim
     (where it falls to 0), < 0 only by concave parts of the outline, so a threshold ≤ 0 no
     longer singles out the ridge."""
-    if not 0 < threshold < math.inf:
+    try:
+        ok = not isinstance(threshold, bool | str) and 0 < float(threshold) < math.inf
+    except (TypeError, ValueError):  # a string, None, an array of several values
+        ok = False
+    if not ok:
         raise InputError("`threshold` (skeletal points: κ̃ above it) must be finite and > 0 "
                          f"(1–4 are typical); got {threshold!r}.")
 

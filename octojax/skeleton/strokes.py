@@ -3,9 +3,9 @@
 :func:`thin` reduces each group of adjacent points to a one-pixel-wide, 8-connected stroke
 (Guo & Hall 1989, algorithm A1, the rule ``skimage.morphology.thin`` implements; equal to it,
 tested). :func:`prune` cuts branches shorter than a length at junctions and removes strokes
-shorter than twice it (peeled from both ends; the classic prune: peel end points, then regrow the surviving ends inside the
-original strokes; Gonzalez & Woods, *Digital Image Processing*, §9.5.8). Both are JAX kernels on
-one (H, W) bool image, jit- and vmap-compatible.
+shorter than twice it (peeled from both ends; the classic prune: peel end points, then regrow
+the surviving ends inside the original strokes; Gonzalez & Woods, *Digital Image Processing*,
+§9.5.8). Both are JAX kernels on one (H, W) bool image, jit- and vmap-compatible.
 
 References: Z. Guo, R. W. Hall, "Parallel thinning with two-subiteration algorithms",
 Comm. ACM 32(3):359–373, 1989, doi:10.1145/62065.62074.

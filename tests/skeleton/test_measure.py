@@ -162,7 +162,7 @@ def test_parameters_out_of_range_are_refused():
             skeletal_measure(U, grad_floor)
     _, kt = skeletal_measure(U)
     # a threshold ≤ 0 took the whole silhouette, NaN none of it
-    for threshold in (0.0, -1.0, np.nan, np.inf):
+    for threshold in (0.0, -1.0, np.nan, np.inf, True, "2", None):  # bools, strings: wrong type
         with pytest.raises(InputError, match="threshold"):
             skeletal_points(kt, one, threshold)
     # traced values (a vmapped sweep over thresholds, a traced floor) pass unchecked
