@@ -187,20 +187,21 @@ def backbones_3d(points: np.ndarray, time: np.ndarray, *, azimuth: float = -60.0
     from matplotlib import colormaps
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
     fig = _figure(size, size * 0.85)
     ax = fig.add_subplot(projection="3d")
     norm = Normalize(float(np.min(time)), float(max(np.max(time), np.min(time) + 1e-9)))
     cmap = colormaps["viridis"]
     if truth is not None:
-        for c in truth:
-            ax.plot(*c.T, color="0.6", lw=0.6)
+        ax.add_collection3d(Line3DCollection(list(np.asarray(truth, float)), colors="0.6",
+                                             lw=0.6))
     shown = np.all(np.isfinite(points), axis=-1)
-    for t in range(len(points)):
-        c = points[t][shown[t]]
-        if len(c) >= 2:
-            ax.plot(*c.T, color=cmap(norm(time[t])), lw=1.6)
-            ax.scatter(*c[0], color="k", s=6)
+    drawn = [t for t in range(len(points)) if shown[t].sum() >= 2]
+    if drawn:  # one artist for all curves: one per frame took minutes for long recordings
+        ax.add_collection3d(Line3DCollection([points[t][shown[t]] for t in drawn], lw=1.6,
+                                             colors=cmap(norm(np.asarray(time)[drawn]))))
+        ax.scatter(*np.stack([points[t][shown[t]][0] for t in drawn]).T, color="k", s=6)
     if shown.any():
         _equal_box(ax, np.where(shown[..., None], points, np.nan))
     ax.view_init(elev=elevation, azim=azimuth)
@@ -287,8 +288,9 @@ def quality_figure(time: np.ndarray, reprojection_error: np.ndarray, valid3d: np
     med[has] = np.nanmedian(err[has], axis=1)
     ax1.plot(time, med, "k.-", lw=1)
     failed = ~np.any(valid3d, axis=1)
-    for t in time[failed]:
-        ax1.axvline(t, color="r", alpha=0.3)
+    if failed.any():  # one artist for all failed frames
+        ax1.vlines(time[failed], 0, 1, transform=ax1.get_xaxis_transform(), color="r",
+                   alpha=0.3)
     ax1.set_xlabel("time (s)")
     ax1.set_title("median reprojection error (px); red: no 3D backbone", fontsize=10)
     ax1.grid(alpha=0.3)

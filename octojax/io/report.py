@@ -26,6 +26,7 @@ import json
 import logging
 from contextlib import ExitStack
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 
@@ -45,25 +46,44 @@ def _reasons(run: dict, T: int) -> list[list[str]]:
     return [frames[t].get("reasons", []) if t < len(frames) else [] for t in range(T)]
 
 
-def _videos(run: dict, masks: np.ndarray) -> tuple[np.ndarray, str]:
-    """The recording's frames (V, T, H, W), re-read from the videos the config names; where
-    they cannot be read, the silhouettes stand in (and the second value says so)."""
-    from octojax.io.video import read_video
+def _backgrounds(run: dict, res: dict, wanted: list[int], notes: list[str]) -> list:
+    """Per view, an iterator of the images (H, W) to draw the frames at positions ``wanted``
+    on: the recording's frames, re-read one at a time (a long recording never sits in memory)
+    from the videos the config names, at the result's frame indices; where they cannot be
+    read, the silhouettes stand in (and ``notes`` says so)."""
+    import cv2
 
-    cfg = run.get("config", {})
-    paths = cfg.get("videos") or []
-    frames = cfg.get("frames")
-    V, T = masks.shape[:2]
-    try:
-        if len(paths) != V:
-            raise InputError(f"run.json names {len(paths)} videos for {V} views")
-        vids = np.stack([read_video(p, tuple(frames) if frames else None) for p in paths])
-        if vids.shape != masks.shape:
-            raise InputError(f"the videos have shape {vids.shape}, the result {masks.shape}")
-        return vids, ""
-    except (InputError, OSError, ValueError) as err:
+    from octojax.io.video import iter_frames
+
+    paths = run.get("config", {}).get("videos") or []
+    masks = res["masks"]
+    V, _, H, W = masks.shape
+    frames = [int(res["frame"][t]) for t in wanted]
+
+    def fallback(err) -> None:
         log.warning("report: drawing on the silhouettes, not the video frames (%s)", err)
-        return masks.astype(np.float32) * 0.35, f"video frames not available ({err})"
+        notes.append(f"video frames not available ({err})")
+
+    def view(v: int):
+        done = 0
+        if len(paths) != V:
+            if v == 0:
+                fallback(f"run.json names {len(paths)} videos for {V} views")
+        else:
+            try:
+                for img in iter_frames(paths[v], frames):
+                    if img.shape != (H, W):
+                        raise InputError(f"{paths[v]}: frames of {img.shape[1]}×{img.shape[0]},"
+                                         f" the result's {W}×{H}")
+                    yield img
+                    done += 1
+                return
+            except (InputError, OSError, ValueError, IndexError, cv2.error) as err:
+                fallback(err)
+        for t in wanted[done:]:
+            yield masks[v, t].astype(np.float32) * 0.35
+
+    return [view(v) for v in range(V)]
 
 
 def write_pyramid_pictures(segmentations, names, out_dir: str | Path) -> list[Path]:
@@ -292,15 +312,19 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
 
     files: dict[str, Path] = {}
     step()  # overlays
-    videos, video_note = _videos(run, res["masks"])
+    sheet = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(sheet_frames, T))})
+    notes: list[str] = []
+    backgrounds = _backgrounds(run, res, list(range(T)) if overlays else sheet, notes)
     view_reasons = [[[r for r in rs if r.startswith(f"{name}:") or r.startswith("3d:")]
                      for rs in reasons] for name in names]
 
     def overlay(v: int, t: int) -> np.ndarray:
-        return viz.overlay_frame(videos[v, t], res["masks"][v, t], res["points2d"][v, t],
-                                 res["valid2d"][v, t], f"{names[v]}  frame {res['frame'][t]}",
+        return viz.overlay_frame(next(backgrounds[v]), res["masks"][v, t],
+                                 res["points2d"][v, t], res["valid2d"][v, t],
+                                 f"{names[v]}  frame {res['frame'][t]}",
                                  "; ".join(view_reasons[v][t]))
 
+    shown = {}  # the sheet's overlays, (v, t) → image
     if overlays:  # frame by frame: a long recording's overlays never sit in memory
         paths = [out / f"overlay_{name}.mp4" for name in names] + [out / "overlay_all.mp4"]
         with ExitStack() as stack:
@@ -310,7 +334,12 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
                 for write, frame in zip(writers[:-1], views, strict=True):
                     write(frame)
                 writers[-1](viz.side_by_side([f[None] for f in views])[0])
+                if t in sheet:
+                    shown |= {(v, t): views[v] for v in range(V)}
         files |= {p.stem: p for p in paths}
+    else:
+        shown = {(v, t): overlay(v, t) for t in sheet for v in range(V)}
+    video_note = notes[0] if notes else ""
 
     step()
     truth3d = truth_arrays["backbone3d"][res["frame"]] if truth_arrays is not None else None
@@ -339,8 +368,7 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     files["quality_png"].write_bytes(quality_png)
 
     step()
-    sheet = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(sheet_frames, T))})
-    sheet_img = np.concatenate([np.concatenate([overlay(v, t) for t in sheet], axis=1)
+    sheet_img = np.concatenate([np.concatenate([shown[v, t] for t in sheet], axis=1)
                                 for v in range(V)], axis=0)
     shrink = min(1.0, 1100 / sheet_img.shape[1])  # the page's width
     if shrink < 1.0:
@@ -395,8 +423,8 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
         parts += ["<h2>Accuracy against the ground truth</h2>", _accuracy_html(accuracy, names)]
     parts += ["<h2>Timings</h2>", _timings_html(run.get("timings", {})),
               "<h2>Files</h2><ul>"
-              + "".join(f'<li><a href="{html.escape(p.name)}">{html.escape(p.name)}</a></li>'
-                        for p in sorted(out.iterdir())
+              + "".join(f'<li><a href="{html.escape(quote(p.name))}">{html.escape(p.name)}</a>'
+                        "</li>" for p in sorted(out.iterdir())
                         if p.is_file() and p.name != "report.html")
               + '<li><a href="report.html">report.html</a></li></ul>']
     page = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"

@@ -312,6 +312,42 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
     return np.stack(out)
 
 
+def iter_frames(path: str | Path, frames: list[int]):
+    """The grayscale frames (H, W) float32 in [0, 1] at the increasing indices ``frames`` of
+    a video file or a folder of images (as :func:`read_video` reads them), one at a time: the
+    frames between are skipped, not kept, so a long video never sits in memory."""
+    path = Path(path)
+    if path.is_dir():
+        files = frame_files(path)
+        for f in frames:
+            if not 0 <= f < len(files):
+                raise InputError(f"{path}: holds {len(files)} images; no frame {f}.")
+            img = cv2.imread(str(files[f]), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise InputError(f"{files[f]}: not a readable image (OpenCV could not decode "
+                                 "it).")
+            yield _to_gray_float(img, str(files[f]))
+        return
+    if not path.is_file():
+        raise InputError(f"{path}: file or folder not found.")
+    _refuse_image_file(path)
+    cap = _open_capture(path)
+    try:
+        at = 0
+        for f in frames:
+            while at < f:
+                if not cap.grab():
+                    raise InputError(f"{path}: frame {at} could not be decoded.")
+                at += 1
+            ok, img = cap.read()
+            if not ok:
+                raise InputError(f"{path}: frame {f} could not be decoded.")
+            at += 1
+            yield _to_gray_float(img, f"{path}, frame {f}")
+    finally:
+        cap.release()
+
+
 def _open_capture(path: Path) -> cv2.VideoCapture:
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
