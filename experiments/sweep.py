@@ -24,9 +24,11 @@ arm length, ``tip_median_percent``, pooled over valid points/frames as
 views of evaluate's per-view 2D backbone errors; ``valid_frames`` (fraction with a 3D
 backbone); ``seconds``: wall time of the stage calls that produced the row, JAX compilation
 included — a call shared by several rows, cached or vmapped, is split evenly among them, so
-the column sums to the sweep's total), and ``sweep.png``, the accuracy against each parameter
-(one line per combination of the other parameters; matplotlib when installed, else drawn with
-OpenCV).
+the column sums to the sweep's total; ``error``: empty, or why the point failed — its stage's
+message, its metrics NaN; the sweep goes on, and stops only when every point failed), rewritten
+as rows finish (an interrupted sweep keeps them), and ``sweep.png``, the accuracy against each
+parameter (one line per combination of the other parameters; matplotlib when installed, else
+drawn with OpenCV).
 
 How each parameter is evaluated
 -------------------------------
@@ -153,6 +155,9 @@ def _parse_value(text: str, knob: Knob, option: str):
         if t.lower() in ("false", "0"):
             return False
         raise InputError(f"{option}: {knob.name} is a switch; give true or false, not {t!r}.")
+    if knob.type is str:
+        raise InputError(f"{option}: {knob.name} takes a name (it picks a method), so it is "
+                         "not swept; set it in the config.")
     try:
         number = float(t)
     except ValueError:
@@ -388,8 +393,9 @@ class _Context:
 @dataclass
 class Sweep:
     """A finished sweep: ``names`` (the swept keys, in order), ``rows`` (one dict per grid
-    point: the values, :data:`METRICS`, ``seconds``), ``results`` (per row, the arrays that
-    :func:`octojax.metrics.evaluate` was given), ``modes`` (key → "vmap" or "rerun"),
+    point: the values, :data:`METRICS`, ``seconds``, ``error``: why the point failed, else
+    ""), ``results`` (per row, the arrays that :func:`octojax.metrics.evaluate` was given;
+    None where it failed), ``modes`` (key → "vmap" or "rerun"),
     ``stage_calls`` (stage → number of kernel calls), ``stage_seconds`` (stage → wall time)
     and ``seconds`` (total)."""
 
@@ -414,12 +420,25 @@ def metrics_row(report: dict) -> dict:
             "valid_frames": report["valid_frames"]}
 
 
-def sweep(config, truth: dict, grid: dict[str, list], vmap: bool = True) -> Sweep:
+def _where(point: dict) -> str:
+    return ", ".join(f"{k}={_fmt(v)}" for k, v in point.items())
+
+
+def _reason(stage: str, e: Exception) -> str:
+    what = " ".join(str(e).split())
+    return f"{stage}: " + (what if isinstance(e, InputError) else f"{type(e).__name__}: {what}")
+
+
+def sweep(config, truth: dict, grid: dict[str, list], vmap: bool = True,
+          csv_path: Path | None = None) -> Sweep:
     """Evaluate the pipeline at every point of ``grid`` (key → values, as
     :func:`parse_params` gives it) on the recording of ``config`` (a loaded
     :class:`~octojax.io.config.Config`) against ``truth`` (backbone3d, backbone2d as
     ``octojax synth`` writes them). ``vmap=False`` re-runs each value instead of vmapping
-    (the module docstring says which keys are vmapped). Changes no global JAX setting."""
+    (the module docstring says which keys are vmapped). A grid point whose stage call fails
+    gets a row of NaN metrics and the reason in ``error``, and the sweep goes on (it raises
+    only when every point failed). With ``csv_path``, the CSV is rewritten as rows finish,
+    so an interrupted sweep keeps them. Changes no global JAX setting."""
     from octojax.metrics import evaluate
     from octojax.pipeline import load_recording
 
@@ -432,6 +451,25 @@ def sweep(config, truth: dict, grid: dict[str, list], vmap: bool = True) -> Swee
     seconds = np.zeros(len(points))
     calls, stage_seconds = {}, {}
     cache: dict = {(): None}  # upstream key → the previous stage's output
+    rows: list = [None] * len(points)
+    results: list = [None] * len(points)
+    errors: list[Exception] = []
+
+    def finish(i, result, error=""):
+        """Row ``i`` once its last stage ran (or a stage failed); the CSV so far rewritten."""
+        t0 = time.perf_counter()
+        if result is None:
+            metrics = dict.fromkeys(METRICS, float("nan")) | {"valid_frames": 0.0}
+        else:
+            metrics = metrics_row(evaluate(result, truth))
+        seconds[i] += time.perf_counter() - t0
+        rows[i] = dict(points[i]) | metrics | {"seconds": float(seconds[i]), "error": error}
+        results[i] = result
+        if csv_path is not None:
+            write_csv(Sweep(names, [r for r in rows if r is not None], [], modes), csv_path)
+
+    if csv_path is not None:
+        write_csv(Sweep(names, [], [], modes), csv_path)  # not an earlier sweep's table
 
     def key(point, stages):
         return tuple((n, point[n]) for n in names if table[n].stage in stages)
@@ -445,6 +483,8 @@ def sweep(config, truth: dict, grid: dict[str, list], vmap: bool = True) -> Swee
             groups.setdefault(g, []).append(i)
         new_cache = {}
         for (up, _), idx in groups.items():
+            if up not in cache:  # an earlier stage failed for these points
+                continue
             combos = list(dict.fromkeys(tuple(points[i][n] for n in batched) for i in idx))
             cfg, params = _params_for(config, points[idx[0]], table)
             fields = tuple(table[n].key for n in batched)
@@ -454,37 +494,55 @@ def sweep(config, truth: dict, grid: dict[str, list], vmap: bool = True) -> Swee
                                             and n not in batched)
                      + (f" (vmap over {len(combos)} value(s) of {', '.join(batched)})"
                         if batched else ""))
-            try:
-                outs = _STAGE_CALLS[stage](cache[up], ctx, cfg, params, fields, combos)
+
+            def call(cfg, params, fields, combos, stage=stage, prev=cache[up]):
+                outs = _STAGE_CALLS[stage](prev, ctx, cfg, params, fields, combos)
                 calls[stage] = calls.get(stage, 0) + 1
+                return outs
+
+            try:
+                outs = call(cfg, params, fields, combos)
             except Exception as e:
-                if not (batched and _is_tracer_error(e)):
-                    raise
-                log.warning("%s: the kernel does not take %s as a traced value (%s); "
-                            "re-running each value", stage, ", ".join(batched),
-                            type(e).__name__)
-                outs = []
-                for combo in combos:
-                    point = dict(points[idx[0]]) | dict(zip(batched, combo, strict=True))
-                    cfg, params = _params_for(config, point, table)
-                    outs += _STAGE_CALLS[stage](cache[up], ctx, cfg, params, (), [])
-                    calls[stage] = calls.get(stage, 0) + 1
+                if not batched:
+                    outs = [e]
+                else:
+                    if _is_tracer_error(e):
+                        log.warning("%s: the kernel does not take %s as a traced value (%s); "
+                                    "re-running each value", stage, ", ".join(batched),
+                                    type(e).__name__)
+                    else:  # find the value(s) that fail
+                        log.warning("%s: the vmapped call failed (%s); re-running each value",
+                                    stage, _reason(stage, e))
+                    outs = []
+                    for combo in combos:
+                        point = dict(points[idx[0]]) | dict(zip(batched, combo, strict=True))
+                        cfg, params = _params_for(config, point, table)
+                        try:
+                            outs += call(cfg, params, (), [])
+                        except Exception as e1:
+                            outs.append(e1)
             dt = time.perf_counter() - t0
             seconds[idx] += dt / len(idx)
             stage_seconds[stage] = stage_seconds.get(stage, 0.0) + dt
             for combo, out in zip(combos, outs, strict=True):
                 point = dict(points[idx[0]]) | dict(zip(batched, combo, strict=True))
-                new_cache[key(point, STAGES[:s + 1])] = out
+                k = key(point, STAGES[:s + 1])
+                mine = [i for i in idx if key(points[i], STAGES[:s + 1]) == k]
+                if isinstance(out, Exception):
+                    errors.append(out)
+                    log.warning("grid point(s) %s failed: %s", "; ".join(
+                        _where(points[i]) for i in mine), _reason(stage, out))
+                    for i in mine:
+                        finish(i, None, _reason(stage, out))
+                    continue
+                new_cache[k] = out
+                if s == len(STAGES) - 1:
+                    for i in mine:
+                        finish(i, out)
         cache = new_cache
 
-    rows, results = [], []
-    for i, point in enumerate(points):
-        t0 = time.perf_counter()
-        result = cache[key(point, STAGES)]
-        row = dict(point) | metrics_row(evaluate(result, truth))
-        seconds[i] += time.perf_counter() - t0
-        rows.append(row | {"seconds": float(seconds[i])})
-        results.append(result)
+    if errors and all(row["error"] for row in rows):
+        raise errors[0]  # nothing worked: a mistake of the config, not of a value
     return Sweep(names, rows, results, modes, calls, stage_seconds, float(seconds.sum()))
 
 
@@ -502,9 +560,9 @@ def _fmt(v) -> str:
 
 def write_csv(result: Sweep, path: Path) -> Path:
     """``sweep.csv``: one row per grid point; columns: the swept keys, :data:`METRICS`,
-    seconds."""
+    seconds, error."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    columns = [*result.names, *METRICS, "seconds"]
+    columns = [*result.names, *METRICS, "seconds", "error"]
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(columns)
@@ -797,10 +855,12 @@ def command(argv: list[str] | None = None) -> Sweep:
         raise InputError(f"{truth_path}: no ground truth; a sweep measures accuracy, so "
                          "give --truth FILE (as `octojax synth` writes it).")
     grid = parse_params(args.param, config)
-    result = sweep(config, dict(np.load(truth_path)), grid, vmap=not args.no_vmap)
-    csv_path = write_csv(result, args.out / "sweep.csv")
+    csv_path = args.out / "sweep.csv"
+    (args.out / "sweep.png").unlink(missing_ok=True)  # not an earlier sweep's plot
+    result = sweep(config, dict(np.load(truth_path)), grid, vmap=not args.no_vmap,
+                   csv_path=csv_path)
     png = plot(result, args.out / "sweep.png", args.plot)
-    T = len(result.results[0]["frame"])
+    T = len(next(r for r in result.results if r is not None)["frame"])
     print(f"\n{cfg_path}: {len(result.rows)} grid points, {T} frames, "
           f"{result.seconds:.1f} s in all (compiling included); stage calls (seconds): "
           + ", ".join(f"{k} {v} ({result.stage_seconds[k]:.1f})"
@@ -809,6 +869,9 @@ def command(argv: list[str] | None = None) -> Sweep:
         print(f"  {n}: {result.modes[n]} ({knobs()[n].why})")
     print()
     print_table(result)
+    for row in result.rows:
+        if row["error"]:
+            print(f"failed: {_where({n: row[n] for n in result.names})}: {row['error']}")
     print(f"\nwrote {csv_path}\n      {png}")
     return result
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import jax
 import numpy as np
 import pytest
 
@@ -63,7 +64,7 @@ def test_csv_rows_columns_and_plot(swept):
     with (swept["out"] / "sweep.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == ["reconstruction.smoothing", "skeleton.threshold",
-                             *sweep_script.METRICS, "seconds"]
+                             *sweep_script.METRICS, "seconds", "error"]
     assert [(float(r["reconstruction.smoothing"]), float(r["skeleton.threshold"]))
             for r in rows] == [(0.3, 2), (0.3, 3), (30, 2), (30, 3)]
     for r in rows:
@@ -138,3 +139,78 @@ def test_which_parameters_are_vmapped():
                           "backbone.th_dist", "backbone.temporal", "skeleton.rtol",
                           "skeleton.levels", "segmentation.scale"}
     assert sweep_script.main(["demo", "--param", "curve.th_dist=2"]) == 2
+
+
+def _csv(path):
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_failing_grid_point_is_recorded_and_the_sweep_goes_on(swept, tmp_path):
+    # n_basis 200 passes the parameter check but exceeds the 2D curves' 100 points: the 3D
+    # stage refuses it when traced; the other point's row must survive, the failure recorded
+    config = swept["out"] / "scene" / "config.toml"
+    result = sweep_script.command([str(config), "--out", str(tmp_path),
+                                   "--param", "reconstruction.n_basis=32,200"])
+    rows = _csv(tmp_path / "sweep.csv")
+    assert [r["reconstruction.n_basis"] for r in rows] == ["32", "200"]
+    assert rows[0]["error"] == "" and float(rows[0]["valid_frames"]) == 1.0
+    assert "n_basis" in rows[1]["error"] and "reconstruction" in rows[1]["error"]
+    assert np.isnan(float(rows[1]["median_3d_mm"])) and float(rows[1]["valid_frames"]) == 0
+    assert result.rows[0]["median_3d_mm"] > 0 and result.results[1] is None
+    # every point failed: a mistake, not a result — exit status 2, the row still written
+    assert sweep_script.main([str(config), "--out", str(tmp_path),
+                              "--param", "reconstruction.n_basis=200"]) == 2
+    assert [r["reconstruction.n_basis"] for r in _csv(tmp_path / "sweep.csv")] == ["200"]
+
+
+def test_a_failing_vmapped_value_fails_alone(swept, tmp_path, monkeypatch):
+    # a vmapped call that fails is re-run value by value: only the failing value's row fails
+    real = sweep_script._STAGE_CALLS["reconstruction"]
+
+    def fragile(prev, ctx, cfg, params, fields, combos):
+        if fields or params.reconstruction.min_angle == 20:
+            raise RuntimeError("out of memory")
+        return real(prev, ctx, cfg, params, fields, combos)
+
+    monkeypatch.setitem(sweep_script._STAGE_CALLS, "reconstruction", fragile)
+    config = load_config(swept["out"] / "scene" / "config.toml")
+    truth = dict(np.load(swept["out"] / "scene" / "truth.npz"))
+    jax.config.update("jax_enable_x64", False)  # as the command runs (conftest restores it)
+    res = sweep_script.sweep(config, truth, {"reconstruction.min_angle": [5.0, 20.0]})
+    assert [r["error"] for r in res.rows] == [
+        "", "reconstruction: RuntimeError: out of memory"]
+    assert res.rows[0]["valid_frames"] == 1.0 and res.stage_calls["reconstruction"] == 1
+
+
+def test_an_interrupted_sweep_keeps_its_finished_rows_not_an_earlier_table(swept, tmp_path,
+                                                                          monkeypatch):
+    # an earlier sweep's table (other columns) and plot in OUT; this sweep is interrupted
+    # (Ctrl-C) in its second 3D call: the CSV must hold the finished row, not the old table
+    (tmp_path / "sweep.csv").write_text("backbone.th_dist,median_3d_mm\n2,0.5\n")
+    (tmp_path / "sweep.png").write_bytes(b"old")
+    real = sweep_script._STAGE_CALLS["reconstruction"]
+
+    def interrupted(prev, ctx, cfg, params, fields, combos):
+        if params.reconstruction.n_basis == 24:
+            raise KeyboardInterrupt
+        return real(prev, ctx, cfg, params, fields, combos)
+
+    monkeypatch.setitem(sweep_script._STAGE_CALLS, "reconstruction", interrupted)
+    config = swept["out"] / "scene" / "config.toml"
+    with pytest.raises(KeyboardInterrupt):
+        sweep_script.command([str(config), "--out", str(tmp_path),
+                              "--param", "reconstruction.n_basis=32,24"])
+    rows = _csv(tmp_path / "sweep.csv")
+    assert [r["reconstruction.n_basis"] for r in rows] == ["32"]
+    assert list(rows[0])[:2] == ["reconstruction.n_basis", "median_3d_mm"]
+    assert float(rows[0]["valid_frames"]) == 1.0
+    assert not (tmp_path / "sweep.png").exists()
+
+
+def test_a_key_that_takes_a_name_is_refused_plainly():
+    # segmentation.galerkin takes "auto", "scipy" or "table": not "is not a number (... takes
+    # str values)", nor a number accepted as a float
+    for values in ("table,scipy", "1,2"):
+        with pytest.raises(InputError, match="segmentation.galerkin takes a name.*not swept"):
+            sweep_script.parse_params([f"segmentation.galerkin={values}"])
