@@ -385,9 +385,10 @@ def cmd_segment(args) -> int:
         raise InputError(f"{e}\n(the views segmented before it are written: "
                          f"{', '.join(str(p) for p in saved)})") from None
     written = saved + write_pyramid_pictures(segs, names, args.out)
-    written += write_segment_tables(segs, names, args.out)
+    written += write_segment_tables(segs, names, args.out, recording.start)
     for name, seg in zip(names, segs, strict=True):
-        print(f"{name}: levels {seg.levels} in windows {seg.windows}, "
+        spans = [(a + recording.start, b + recording.start) for a, b in seg.windows]
+        print(f"{name}: levels {seg.levels} in windows {spans} (video frames), "
               f"{seg.n_segments} segments chosen, silhouettes in "
               f"{100 * seg.masks.any(axis=(1, 2)).mean():.0f}% of frames")
     print("\nwrote:\n  " + "\n  ".join(str(p) for p in written))

@@ -249,21 +249,31 @@ def test_segment_command_keeps_the_views_done_when_a_later_one_fails(demo, tmp_p
     assert not (tmp_path / "seg" / "masks_cam1.npz").exists()
 
 
-def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path, capsys):
-    """`octojax segment`: SWA from the config's clicks (here at a quarter of the size)."""
+@pytest.mark.parametrize("frames", [None, (1, 4)])
+def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path, capsys,
+                                                                 frames):
+    """`octojax segment`: SWA from the config's clicks (here at a quarter of the size); with
+    a frame range, every frame number written is the video's."""
     def swa(doc, scene):
         doc["segmentation"].remove("masks")
         doc["segmentation"]["scale"] = 0.25
+        if frames is not None:
+            doc["recording"]["frames"] = list(frames)
+            for note in doc["annotation"]:
+                note["clicks"] = [[x, y, max(f, frames[0])] for x, y, f in note["clicks"]]
 
     cfg = _edit(demo, tmp_path, swa)
     assert main(["segment", str(cfg), "--out", str(tmp_path / "seg")]) == 0
     assert "masks = [" in capsys.readouterr().out
     config = load_config(cfg)
+    start, T = (0, 4) if frames is None else (frames[0], frames[1] - frames[0])
     for v, name in enumerate(("cam0", "cam1")):
-        masks = read_npz(tmp_path / "seg" / f"masks_{name}.npz")["masks"]
-        assert masks.shape == (4, 480, 640) and masks.any(axis=(1, 2))[0]
+        written = read_npz(tmp_path / "seg" / f"masks_{name}.npz")
+        masks = written["masks"]
+        np.testing.assert_array_equal(written["frame"], start + np.arange(T))
+        assert masks.shape == (T, 480, 640) and masks.any(axis=(1, 2))[0]
         for x, y, f in config.annotations[v].clicks:  # the clicked segment is in the silhouette
-            assert masks[int(f), int(round(y)), int(round(x))]
+            assert masks[int(f) - start, int(round(y)), int(round(x))]
         picture = (tmp_path / "seg" / f"pyramid_{name}.png").read_bytes()
         assert picture.startswith(b"\x89PNG")
         # the level's segments, in video pixels: each click inside a chosen segment's box
@@ -277,6 +287,9 @@ def test_segment_command_writes_silhouettes_and_pyramid_pictures(demo, tmp_path,
                        and float(r["frame_min"]) <= f <= float(r["frame_max"]) for r in chosen)
         assert max(float(r["x_max"]) for r in rows) <= 639
         assert max(float(r["y_max"]) for r in rows) <= 479
+        # the segments cover the clip: video frames start … start + T - 1
+        assert min(float(r["frame_min"]) for r in rows) == start
+        assert max(float(r["frame_max"]) for r in rows) == start + T - 1
 
 
 def test_track_output_folder_mistakes_stop_before_the_work(demo, tmp_path, capsys):

@@ -120,14 +120,16 @@ def _cell(value: float, fmt: str) -> str:
     return "" if np.isnan(value) else format(value, fmt)
 
 
-def write_segment_tables(segmentations, names, out_dir: str | Path) -> list[Path]:
+def write_segment_tables(segmentations, names, out_dir: str | Path,
+                         first_frame: int = 0) -> list[Path]:
     """``segments_<camera>.csv`` per view: one row per segment of the level used in the first
     window segmented (the one ``pyramid_<camera>.png`` shows; :func:`octojax.segment.segments`)
     — whether the silhouette holds it (``chosen``: it holds a click), its volume (voxels of
     the pyramid), saliency Γ and, over its voxels (empty when it has none), the mean and
     standard deviation of the intensity, centroid and spread (standard deviation) in video
     pixels and frames, velocity (video pixels per frame; empty for a segment in one frame)
-    and bounding box (its first and last pixel and frame). Returns the paths."""
+    and bounding box (its first and last pixel and frame). Frames are the video's: the
+    segmented clip's first is ``first_frame`` (the recording's start). Returns the paths."""
     import csv
 
     from octojax.segment import clicked_segments, segments
@@ -139,7 +141,7 @@ def write_segment_tables(segmentations, names, out_dir: str | Path) -> list[Path
         pyr = seg.pyramid
         (h, w), (H, W) = pyr.shape[1:], seg.masks.shape[1:]
         sx, sy = (w - 1) / max(W - 1, 1), (h - 1) / max(H - 1, 1)
-        start = seg.windows[seg.first][0]
+        start = first_frame + seg.windows[seg.first][0]
         table = segments(pyr, seg.levels[seg.first])
         chosen = np.zeros(len(table.volume), bool)
         chosen[clicked_segments(table.labels, seg.clicks)] = True
