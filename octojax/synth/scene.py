@@ -113,12 +113,21 @@ def make_rig(
     A steeper second view (45°) sees the curled tip overlap itself, and the silhouette's
     ridge then leaves the projected centreline (``curl``: 92 % of skeletal points within
     1.5 px instead of 95 %)."""
-    if views < 2:
-        raise InputError(f"`views` must be at least 2; got {views}.")
-    if not 60.0 <= baseline_deg <= 100.0:
-        raise InputError(f"`baseline_deg` must be in [60, 100]; got {baseline_deg}.")
+    if not is_int(views) or views < 2:
+        raise InputError(f"`views` (--views) must be an integer ≥ 2; got {views!r}.")
+    if not isinstance(baseline_deg, int | float | np.number) or not 60.0 <= baseline_deg <= 100.0:
+        raise InputError(f"`baseline_deg` (--baseline) must be in [60, 100]; got"
+                         f" {baseline_deg!r}.")
+    if (views - 1) * baseline_deg > 300.0:
+        raise InputError(f"`views` × `baseline_deg` (--views, --baseline): {views} cameras"
+                         f" {baseline_deg:g}° apart go {(views - 1) * baseline_deg:g}° around the"
+                         f" workspace, so the first and the last would be less than 60° apart;"
+                         f" give fewer views or a smaller baseline.")
     rng = np.random.default_rng(seed + 1000)
     W, H = size
+    # Principal-point jitter within what the framing leaves free: the sphere's image reaches
+    # 0.4525 H from the principal point at most (f ≥ 0.855 H), so it stays in view.
+    pp = min(8.0, 0.035 * H)
     cams = []
     for v in range(views):
         az = np.deg2rad((v - (views - 1) / 2) * baseline_deg + rng.uniform(-3, 3))
@@ -128,8 +137,8 @@ def make_rig(
         centre = np.asarray(target) + dist * np.array(
             [np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
         R, t = look_at(centre, target)
-        K = np.array([[f, 0.0, W / 2 + rng.uniform(-8, 8)], [0.0, f, H / 2 + rng.uniform(-8, 8)],
-                      [0.0, 0.0, 1.0]])
+        K = np.array([[f, 0.0, W / 2 + rng.uniform(-pp, pp)],
+                      [0.0, f, H / 2 + rng.uniform(-pp, pp)], [0.0, 0.0, 1.0]])
         d = [rng.uniform(-0.15, -0.05), rng.uniform(0.0, 0.05), 0.0, 0.0, 0.0] if distortion \
             else None
         cams.append(Camera.from_krt(K, R, t, distortion=d))
@@ -253,13 +262,16 @@ def make_scene(
     baseline_deg : angle between neighbouring cameras (60–100°).
     length, base_radius (mm), taper (tip/base radius), n_points (truth samples per frame).
     seed : everything random (movement jitter, rig jitter, textures, noise) follows from it.
-    n_spheres : spheres swept along the arm by the renderer.
+    n_spheres : spheres swept along the arm by the renderer; more where a long or thin arm
+    needs them to keep them at most half the local radius apart (a smooth tube, not beads).
     """
     if difficulty not in DIFFICULTIES:
         raise InputError(f"`difficulty` must be one of {sorted(DIFFICULTIES)}; got"
                          f" {difficulty!r}.")
     _check_timing(frames, fps)
     _check_size(size)
+    if not is_int(seed) or seed < 0:
+        raise InputError(f"`seed` (--seed) must be an integer ≥ 0; got {seed!r}.")
     diff = DIFFICULTIES[difficulty]
     W, H = size
     move = make_movement(preset, length=length, base_radius=base_radius, taper=taper,
@@ -279,6 +291,9 @@ def make_scene(
     body_centre = base - towards_cams * body_r[0] * 0.95
     body_A = np.diag(1.0 / body_r)
 
+    # Spheres sit equal steps of ∫ ds / r apart (sphere_parameters): ≤ r / 2 each.
+    per_radius = (-np.log(taper) / (1.0 - taper) if taper < 1.0 else 1.0) / base_radius
+    n_spheres = max(int(n_spheres), int(np.ceil(2.0 * move.length.max() * per_radius)) + 1)
     u_sph = np.asarray(sphere_parameters(n_spheres, taper))
     u_truth = np.linspace(0.0, 1.0, n_points)
     r_sph = np.interp(u_sph, u_truth, move.radius)
@@ -365,10 +380,12 @@ def make_scene(
     calib = _calibration_object(rig, lo - 20.0, hi + 20.0, size)
     notes = [_annotations(backbone2d[v], masks[v], move.radius, rig[v], move.backbone)
              for v in range(views)]
-    params = dict(preset=preset, difficulty=difficulty, views=views, frames=frames, fps=fps,
-                  size=list(size), distortion=distortion, baseline_deg=baseline_deg,
-                  length=length, base_radius=base_radius, taper=taper, n_points=n_points,
-                  seed=seed)
+    # Plain Python numbers: numpy ones (accepted above) would not serialise to scene.json.
+    params = dict(preset=preset, difficulty=difficulty, views=int(views), frames=int(frames),
+                  fps=float(fps), size=[int(s) for s in size], distortion=bool(distortion),
+                  baseline_deg=float(baseline_deg), length=float(length),
+                  base_radius=float(base_radius), taper=float(taper), n_points=int(n_points),
+                  seed=int(seed))
     return Scene(move, rig, videos, masks, backbone2d, calib, notes, fps, difficulty, params)
 
 
@@ -384,8 +401,8 @@ MIN_SIZE = (64, 48)
 
 def _check_size(size) -> None:
     """Width and height integers of at least ``MIN_SIZE``, width ≥ height: the cameras frame
-    the arm by the image height (their principal points jitter by up to 8 px), so a smaller
-    or a portrait image cuts it off and the annotations leave the image."""
+    the arm by the image height (their principal points jitter by up to 8 px, less in small
+    images), so a smaller or a portrait image cuts it off and the annotations leave the image."""
     ok = (isinstance(size, tuple | list) and len(size) == 2 and all(map(is_int, size))
           and size[0] >= MIN_SIZE[0] and size[1] >= MIN_SIZE[1] and size[0] >= size[1])
     if not ok:
