@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import json
 import logging
+import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -65,10 +67,14 @@ def scene_config(scene, videos: list[str], calibration: str = "calibration.toml"
 
 
 def write_scene(scene, outdir, *, video_format: str = "avi", preview: bool = False) -> dict:
-    """Write every file of a scene into ``outdir``; returns {name: Path}."""
+    """Write every file of a scene into ``outdir``; returns {name: Path}. Over an earlier
+    scene (``scene.json`` there), the scene files this one does not write — another camera's
+    video, a DLT CSV beside a distorted rig, an old preview — are removed: they would not
+    match the new scene."""
     from octojax.viz import contact_sheet
 
     out = Path(outdir)
+    earlier = _scene_files(out) if (out / "scene.json").is_file() else set()
     out.mkdir(parents=True, exist_ok=True)
     files = {}
     V = scene.videos.shape[0]
@@ -113,4 +119,25 @@ def write_scene(scene, outdir, *, video_format: str = "avi", preview: bool = Fal
         p = out / "preview.png"
         cv2.imwrite(str(p), sheet)
         files["preview"] = p
+    written = set(files.values()) | {obj / f for n in names for f in (f"{n}.png",
+                                                                      f"points_{n}.csv")}
+    for stale in earlier - written:
+        if stale.is_dir():
+            shutil.rmtree(stale)
+        else:
+            stale.unlink(missing_ok=True)
     return files
+
+
+_CAMERA = re.compile(r"cam\d+")
+
+
+def _scene_files(out: Path) -> set[Path]:
+    """The files an ``octojax synth`` scene in ``out`` may hold per camera or option: camera
+    videos (``cam<v>.avi`` or ``cam<v>/``), the calibration object's per-camera files, the DLT
+    CSV and the preview."""
+    found = {p for p in out.glob("cam*") if _CAMERA.fullmatch(p.stem)
+             and (p.suffix == ".avi" or p.is_dir())}
+    found |= {p for p in (out / "calibration_object").glob("*")
+              if _CAMERA.fullmatch(p.stem.removeprefix("points_"))}
+    return found | {p for p in (out / "calibration_dlt.csv", out / "preview.png") if p.exists()}

@@ -142,6 +142,26 @@ def test_cli_synth(tmp_path, capsys):
     assert read_npz(out / "truth.npz")["masks"].shape == (3, 4, 240, 320)
 
 
+def test_a_scene_written_over_another_leaves_none_of_its_files(tmp_path):
+    """3 cameras without distortion, with a preview, then 2 distorted cameras as image folders
+    into the same folder: the old third camera, the DLT CSV that no longer matches the rig,
+    the preview and the .avi videos are gone; a file of the user's stays."""
+    out = tmp_path / "scene"
+    write_scene(make_scene("reach", "easy", views=3, frames=2, size=(64, 48), seed=0), out,
+                preview=True)
+    (out / "notes.txt").write_text("mine")
+    assert {p.name for p in out.iterdir()} >= {"cam2.avi", "calibration_dlt.csv",
+                                               "preview.png"}
+    write_scene(make_scene("reach", "easy", views=2, frames=2, size=(64, 48), seed=0,
+                           distortion=True), out, video_format="images")
+    assert sorted(p.name for p in out.iterdir()) == [
+        "calibration.toml", "calibration_object", "cam0", "cam1", "config.toml", "notes.txt",
+        "scene.json", "truth.npz"]
+    assert sorted(p.name for p in (out / "calibration_object").iterdir()) == [
+        "cam0.png", "cam1.png", "points_cam0.csv", "points_cam1.csv", "points_world.csv"]
+    assert read_video(out / "cam1").shape == (2, 48, 64)
+
+
 def test_bad_parameters():
     with pytest.raises(InputError, match="difficulty"):
         make_scene("reach", "extreme", **SMALL)
