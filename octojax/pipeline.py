@@ -361,7 +361,7 @@ def track_config(config_path: str | Path, out: str | Path, progress: Progress | 
     ``report.html`` (:func:`octojax.io.report.write_report`). Returns (Result, {name: path
     written})."""
     from octojax.io import write_npz
-    from octojax.io.report import write_pyramid_pictures, write_report
+    from octojax.io.report import report_files, write_pyramid_pictures, write_report
     from octojax.io.results import check_output_folder
 
     config = load_config(config_path)
@@ -384,8 +384,10 @@ def track_config(config_path: str | Path, out: str | Path, progress: Progress | 
                          "what is wrong; they are written to "
                          f"{', '.join(str(p) for p in kept)}: if they miss the arm, choose "
                          "another level or other clicks, e.g. with `octojax annotate`)") from None
-    for stale in ("evaluation.json", *(p.name for p in out.glob("pyramid_*.png"))):
-        (out / stale).unlink(missing_ok=True)  # a report must not show an earlier run's
+    # an earlier run's evaluation, pyramid pictures and report would pass for this run's
+    # (with --no-report, or a camera renamed, nothing would overwrite them)
+    for stale in [out / "evaluation.json", *out.glob("pyramid_*.png"), *report_files(out)]:
+        stale.unlink(missing_ok=True)
     files = write_result(result, out, config.to_dict())
     if result.segmentations is not None:
         for path in write_pyramid_pictures(result.segmentations, result.names, out):

@@ -301,15 +301,19 @@ def test_track_output_folder_mistakes_stop_before_the_work(demo, tmp_path, capsy
 
 
 def test_track_into_an_earlier_result_keeps_nothing_stale(demo, tmp_path, monkeypatch):
-    """Re-running into a folder: an earlier evaluation and pyramid pictures are removed
-    (the report would show them as this run's); run.json's paths are absolute."""
+    """Re-running into a folder: an earlier evaluation, pyramid pictures and report are
+    removed (they would pass for this run's); run.json's paths are absolute."""
     out = tmp_path / "r"
     out.mkdir()
-    (out / "evaluation.json").write_text("{}")
-    (out / "pyramid_cam0.png").write_bytes(b"old")
+    old = ["evaluation.json", "pyramid_cam0.png", "report.html", "overlay_cam0.mp4",
+           "overlay_all.mp4", "backbone3d.png", "backbone3d_turn.gif", "kinematics.npz",
+           "kinematics.png", "quality.png"]
+    for name in old + ["notes.txt"]:
+        (out / name).write_bytes(b"old")
     monkeypatch.chdir(demo)
     assert main(["track", "scene/config.toml", "--out", str(out), "--no-report"]) == 0
-    assert not (out / "evaluation.json").exists() and not (out / "pyramid_cam0.png").exists()
+    assert not [name for name in old if (out / name).exists()]
+    assert (out / "notes.txt").read_bytes() == b"old"  # not a result file: kept
     config = json.loads((out / "run.json").read_text())["config"]
     assert config["calibration"] == str(demo / "scene" / "calibration.toml")
     assert all(p.startswith("/") for p in config["videos"] + config["masks"])

@@ -86,6 +86,17 @@ def _backgrounds(run: dict, res: dict, wanted: list[int], notes: list[str]) -> l
     return [view(v) for v in range(V)]
 
 
+#: what :func:`write_report` writes into a result folder (globs)
+REPORT_FILES = ("report.html", "overlay_*.mp4", "backbone3d.png", "backbone3d_turn.gif",
+                "kinematics.npz", "kinematics.png", "quality.png")
+
+
+def report_files(out_dir: str | Path) -> list[Path]:
+    """The files of a report in ``out_dir`` (:data:`REPORT_FILES`), e.g. an earlier run's."""
+    return sorted({p for pattern in REPORT_FILES for p in Path(out_dir).glob(pattern)
+                   if p.is_file()})
+
+
 def write_pyramid_pictures(segmentations, names, out_dir: str | Path) -> list[Path]:
     """``pyramid_<camera>.png`` per view (:func:`octojax.viz.pyramid_figure`): the SWA level
     used and its neighbours (rows) for the first, middle and last frame of the first window
