@@ -8,11 +8,14 @@ import numpy as np
 
 from octojax.errors import InputError
 
+_MISSING = {"", "NA", "N/A", "#N/A"}  # cells of a point not seen (R, Excel); nan reads as float
+
 
 def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
     """Read an (N, ncols) float table; comma or whitespace separated; a non-numeric first row
     (after any ``#`` lines) is a header and skipped; ``#`` lines are comments; a blank row (but
-    for trailing ones), blank cells or ``nan`` mark missing points (kept as NaN)."""
+    for trailing ones), blank cells, ``nan`` or ``NA`` / ``N/A`` (R's, Excel's) mark missing
+    points (kept as NaN)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: file not found.")
@@ -26,7 +29,7 @@ def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
     first = True  # the first row but for comments: it may be a header
     for i, line in enumerate(lines):
         line = line.strip()
-        if line.startswith("#"):
+        if line.startswith("#") and not line.upper().startswith("#N/A"):  # Excel's missing
             continue
         may_be_header, first = first, False
         if not line:
@@ -34,7 +37,7 @@ def read_points_csv(path: str | Path, ncols: int) -> np.ndarray:
             continue
         cells = [c.strip() for c in (line.split(",") if "," in line else line.split())]
         try:
-            vals = [float(c) if c else np.nan for c in cells]
+            vals = [np.nan if c.upper() in _MISSING else float(c) for c in cells]
         except ValueError:
             if may_be_header:
                 continue  # header

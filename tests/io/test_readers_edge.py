@@ -166,6 +166,16 @@ def test_points_csv_header_after_comment_lines(tmp_path):
         read_points_csv(path, 3)
 
 
+@pytest.mark.parametrize("missing", ["NA", "N/A", "#N/A", "nan", ""])
+def test_points_csv_missing_points_as_r_and_excel_write_them(tmp_path, missing):
+    # R writes NA, Excel #N/A: a first row of them was taken as a header (and #N/A rows as
+    # comments), shifting every later point against the other cameras' rows
+    path = tmp_path / "cam0.csv"
+    path.write_text(f"{missing},{missing}\n1,2\n{missing},{missing}\n3,4\n")
+    np.testing.assert_array_equal(read_points_csv(path, 2),
+                                  [[np.nan, np.nan], [1, 2], [np.nan, np.nan], [3, 4]])
+
+
 def test_probability_masks_are_refused(tmp_path):
     """Soft masks (a network's probabilities) would be 'inside' wherever nonzero."""
     prob = np.full((2, 4, 6), 0.01)
