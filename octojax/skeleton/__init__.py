@@ -18,6 +18,7 @@ from octojax.skeleton.measure import (
 )
 from octojax.skeleton.poisson import (
     RESULT_MAX_STEPS,
+    RESULT_NOT_FINITE,
     RESULT_SUCCESS,
     PoissonParams,
     PoissonSolution,
@@ -41,6 +42,7 @@ __all__ = [
     "PoissonParams",
     "PoissonSolution",
     "RESULT_MAX_STEPS",
+    "RESULT_NOT_FINITE",
     "RESULT_SUCCESS",
     "poisson_operator",
     "ridge_maxima",

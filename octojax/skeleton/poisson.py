@@ -81,13 +81,16 @@ class PoissonParams(eqx.Module):
 
 RESULT_SUCCESS = 0
 RESULT_MAX_STEPS = 1
+RESULT_NOT_FINITE = 2
 
 
 class PoissonSolution(eqx.Module):
     """U (H, W) float: the solution, 0 outside the mask; steps: CG iterations; residual:
     CG's final max-norm residual relative to ``max(b)`` (its recurrence; in float32 the residual
     recomputed from U is limited by rounding, ≈ 1e-7 · 4 max U); empty: the mask had no pixel;
-    result: ``RESULT_SUCCESS`` (0) or ``RESULT_MAX_STEPS`` (1: CG stopped at ``max_steps``)."""
+    result: ``RESULT_SUCCESS`` (0), ``RESULT_MAX_STEPS`` (1: CG stopped at ``max_steps``) or
+    ``RESULT_NOT_FINITE`` (2: the residual is NaN or inf, e.g. from a NaN in a soft mask or
+    right-hand side)."""
 
     U: Float[Array, "H W"]
     steps: Int[Array, ""]
@@ -318,7 +321,9 @@ def _solve_window(m, params: PoissonParams, rhs=None, band_shifts=None, band=1):
 
     U, (steps, r) = jax.lax.custom_linear_solve(matvec, b, solve, symmetric=True,
                                                 has_aux=True)
-    result = jnp.where(steps < params.max_steps, RESULT_SUCCESS, RESULT_MAX_STEPS)
+    result = jnp.where(jnp.isfinite(r),
+                       jnp.where(steps < params.max_steps, RESULT_SUCCESS, RESULT_MAX_STEPS),
+                       RESULT_NOT_FINITE)
     return U, steps, r, result
 
 

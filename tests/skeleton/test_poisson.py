@@ -10,6 +10,7 @@ from reference import spsolve_poisson
 
 from octojax.errors import InputError
 from octojax.skeleton import (
+    RESULT_NOT_FINITE,
     PoissonParams,
     skeletal_points_from_masks,
     solve_poisson,
@@ -231,3 +232,13 @@ def test_banded_stack_matches_spsolve(max_groups):
         assert _rel(U, ref, masks[f]) < 1e-4 and np.all(U[~masks[f]] == 0)
         assert int(sol.result[f]) == 0 and not bool(sol.empty[f])
     assert bool(sol.empty[4]) and float(jnp.abs(sol.U[4]).max()) == 0.0
+
+
+def test_a_nan_in_a_soft_mask_is_not_reported_as_converged():
+    # a NaN in a soft mask (or its right-hand side) made U all NaN with result 0, "success"
+    mask, _ = _disk(10)
+    soft = mask.astype(np.float32)
+    soft[10, 10] = np.nan
+    sol = solve_poisson(jnp.asarray(soft))
+    assert int(sol.result) == RESULT_NOT_FINITE
+    assert int(solve_poisson(jnp.asarray(mask, jnp.float32)).result) == 0
