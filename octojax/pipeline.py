@@ -384,6 +384,7 @@ def track_config(config_path: str | Path, out: str | Path, progress: Progress | 
                          "what is wrong; they are written to "
                          f"{', '.join(str(p) for p in kept)}: if they miss the arm, choose "
                          "another level or other clicks, e.g. with `octojax annotate`)") from None
+    made.clear()  # the recording's videos, no longer needed: not held through the report
     # an earlier run's evaluation, pyramid pictures and report would pass for this run's
     # (with --no-report, or a camera renamed, nothing would overwrite them)
     for stale in [out / "evaluation.json", *out.glob("pyramid_*.png"), *report_files(out)]:
