@@ -149,6 +149,9 @@ def knobs() -> dict[str, Knob]:
 
 def _parse_value(text: str, knob: Knob, option: str):
     t = text.strip()
+    if not t:
+        raise InputError(f"{option}: an empty value for {knob.name} (a stray or trailing "
+                         "comma?); give the values separated by single commas.")
     if knob.type is bool:
         if t.lower() in ("true", "1"):
             return True

@@ -117,6 +117,9 @@ def test_parameter_names_and_values_are_checked(swept):
         sweep_script.parse_params(["curve.th_dist=2,3"])
     with pytest.raises(InputError, match="'abc' is not a number"):
         sweep_script.parse_params(["skeleton.threshold=1,abc"])
+    for values in ("1,2,", "1,,2"):
+        with pytest.raises(InputError, match="empty value for skeleton.threshold"):
+            sweep_script.parse_params([f"skeleton.threshold={values}"])
     with pytest.raises(InputError, match="whole numbers"):
         sweep_script.parse_params(["reconstruction.n_basis=32.5"])
     with pytest.raises(InputError, match="KEY=V1,V2"):
