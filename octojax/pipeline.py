@@ -246,6 +246,11 @@ def load_recording(config: Config) -> Recording:
         raise InputError(f"{config.calibration} holds {len(rig)} cameras but the config lists "
                          f"{len(config.videos)} videos; give one video per camera, in "
                          "calibration order.")
+    for name in rig.names:  # each names result files: overlay_<name>.mp4, masks_<name>.npz …
+        if name in ("", ".", "..", "all") or any(c in name for c in "/\\\0"):
+            raise InputError(f"{config.calibration}: the camera name {name!r} cannot name its "
+                             "result files (overlay_<name>.mp4; \"all\" is the views side by "
+                             "side); rename the camera in the calibration file.")
     fps = config.fps
     if fps is None:
         known = [(p, r) for p in config.videos if (r := video_info(p)[3]) is not None and r > 0]

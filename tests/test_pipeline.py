@@ -111,6 +111,13 @@ def _two_cams_three_videos(doc, scene):
     doc["segmentation"]["masks"].append("masks_cam0.npz")
 
 
+def _camera_named(name):
+    def rename(doc, scene):
+        path = scene / "calibration.toml"
+        path.write_text(path.read_text().replace('name = "cam1"', f'name = "{name}"'))
+    return rename
+
+
 def _short_video(doc, scene):
     from octojax.io import read_video, write_video
 
@@ -129,6 +136,8 @@ def _cam1_at_30_fps(doc, scene):
     (lambda d, s: (s / "cam1.avi").unlink(), "cam1.avi: video not found"),
     (_two_cams_three_videos, "holds 2 cameras but the config lists 3 videos"),
     (_short_video, "differ in length"),
+    (_camera_named("top/left"), "camera name 'top/left' cannot name its result files"),
+    (_camera_named("all"), "camera name 'all' cannot name its result files"),
     (lambda d, s: d["recording"].__setitem__("frames", [0, 9]), "frame"),
     (lambda d, s: d["annotation"][1].__setitem__("clicks", [[900.0, 10.0, 1]]),
      "outside the 640×480 image"),
