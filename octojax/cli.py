@@ -65,6 +65,17 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number, 0-65535 (0: a free one); "
+                                         f"got {text!r}")
+    return port
+
+
 def _print_table(rows: list[tuple], header: tuple) -> None:
     cells = [tuple(str(c) for c in r) for r in [header, *rows]]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
@@ -114,7 +125,9 @@ def _print_timings(timings: dict) -> None:
 
 def cmd_demo(args) -> int:
     from octojax.demo import run_demo
+    from octojax.io.results import check_output_folder
 
+    check_output_folder(args.out)  # before the rendering, not after it
     log.info("demo: rendering a synthetic %s (%s) recording, 2 views x %d frames, seed %d",
              args.preset, args.difficulty, args.frames, args.seed)
     report = run_demo(args.out, args.preset, args.difficulty, args.seed, args.frames,
@@ -150,6 +163,17 @@ def cmd_annotate(args) -> int:
 
     from octojax.io.annotate import AnnotationServer, AnnotationSession
 
+    if args.port:  # a port in use stops here, not after the pyramids
+        import socket
+
+        with socket.socket() as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds
+            try:
+                probe.bind(("127.0.0.1", args.port))
+            except OSError as e:
+                raise InputError(f"--port {args.port}: cannot serve on 127.0.0.1:{args.port} "
+                                 f"({e.strerror}); choose another port, or leave --port out "
+                                 "for a free one.") from None
     print(f"octojax annotate: reading {args.config} and building each view's SWA pyramid …")
     session = AnnotationSession(args.config, progress=_Progress())
     for text in session.warnings:
@@ -252,6 +276,12 @@ def cmd_batch(args) -> int:
         why = f": {rec.error}" if rec.error else ""
         print(f"\r{rec.name}: {rec.status}{took}{why}".ljust(50), file=sys.stderr, flush=True)
 
+    if args.workers is not None and (args.slurm or args.scheduler is not None):
+        raise InputError("--workers is for local runs; a Dask cluster (--scheduler, --slurm) "
+                         "has its own workers: leave --workers out, or run locally.")
+    if args.slurm and not (args.jobs >= 1 and args.slurm_cores >= 1):
+        raise InputError(f"--jobs and --slurm-cores must be at least 1; got --jobs {args.jobs},"
+                         f" --slurm-cores {args.slurm_cores}.")
     scheduler, cluster = args.scheduler, None
     if args.slurm:
         find_recordings(args.dataset)  # a mistake in the dataset stops before any job starts
@@ -289,6 +319,7 @@ def cmd_refine(args) -> int:
 
     from octojax.io import read_calibration, write_calibration
     from octojax.io.config import load_config
+    from octojax.io.results import check_output_folder
     from octojax.pipeline import PipelineParams, load_recording, load_silhouettes, track
     from octojax.refine import refine_rig
 
@@ -306,6 +337,7 @@ def cmd_refine(args) -> int:
     if not (np.isfinite(args.marker_weight) and args.marker_weight > 0):
         raise InputError(f"--marker-weight must be a positive number; got "
                          f"{args.marker_weight}.")
+    check_output_folder(args.out)  # before the minutes of tracking, not after them
     config = load_config(args.config)
     markers = {}
     if args.points_world is not None:  # read before the minutes of tracking
@@ -425,6 +457,7 @@ def cmd_synth(args) -> int:
     from octojax.io.scene import write_scene
     from octojax.synth import make_scene
 
+    _check_synth_folder(args.outdir, args.views)
     t0 = time.perf_counter()
     log.info("rendering %s (%s), %d views x %d frames, seed %d", args.preset, args.difficulty,
              args.views, args.frames, args.seed)
@@ -442,6 +475,23 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _check_synth_folder(out: Path, views: int) -> None:
+    """Refuse to write a scene over files that are not an earlier scene's (no scene.json
+    there): a user's recording, say. An earlier scene is written over, as documented."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder; give a new or empty folder.")
+    if not out.is_dir() or (out / "scene.json").is_file():
+        return
+    names = ["config.toml", *(f"cam{v}{ext}" for v in range(views) for ext in (".avi", "")),
+             "calibration.toml", "calibration_dlt.csv", "truth.npz", "calibration_object",
+             "preview.png"]
+    clash = [n for n in names if (out / n).exists()]
+    if clash:
+        raise InputError(f"{out}: holds {', '.join(clash)}, not an earlier `octojax synth` "
+                         "scene's (no scene.json); the scene would overwrite them. Give a new "
+                         "or empty folder.")
+
+
 def _camera_names(names: str | None, n_cameras: int, per: str) -> list[str] | None:
     """``--names`` a,b,… as a list of one name per camera (None when not given)."""
     if not names:
@@ -451,6 +501,23 @@ def _camera_names(names: str | None, n_cameras: int, per: str) -> list[str] | No
         raise InputError(f"--names gives {len(out)} name(s) for {n_cameras} cameras (one "
                          f"{per} each); give one name per camera, comma-separated.")
     return out
+
+
+def _check_calibration_out(args) -> None:
+    """``--out`` checked before the fit, not after it: a file in an existing folder, of a
+    format its suffix names (or --format gives)."""
+    from octojax.io.calibration import SUFFIX_FORMATS
+
+    out = args.out
+    if out.is_dir():
+        raise InputError(f"{out}: is a folder; give --out a calibration file (.toml, .csv, "
+                         ".yml/.xml).")
+    if not out.parent.is_dir():
+        raise InputError(f"{out}: its folder {out.parent} does not exist; make it, or give "
+                         "--out a file in an existing folder.")
+    if args.format is None and out.suffix.lower() not in SUFFIX_FORMATS:
+        raise InputError(f"{out}: no calibration format has the suffix {out.suffix!r}; give "
+                         "--out a .toml, .csv, .yml or .xml file, or give --format.")
 
 
 def _check_can_store_distortion(args) -> None:
@@ -498,6 +565,7 @@ def cmd_calibrate_checkerboard(args) -> int:
     from octojax.geometry.checkerboard import calibrate_checkerboard
     from octojax.io.images import read_gray_images
 
+    _check_calibration_out(args)
     names = _camera_names(args.names, len(args.images), "image glob")
     _check_can_store_distortion(args)  # OpenCV's calibration always fits distortion
     images = [read_gray_images(spec) for spec in args.images]
@@ -544,6 +612,11 @@ def cmd_calibrate_object(args) -> int:
     from octojax.geometry import Rig
     from octojax.geometry.refine import fit_camera
 
+    _check_calibration_out(args)
+    if any(args.out.resolve() == p.resolve() for p in [args.points_world, *args.points_image]):
+        raise InputError(f"{args.out}: is one of the input files (--points-world, "
+                         "--points-image); the calibration would replace it. Give --out "
+                         "another file.")
     markers = _read_markers(args.points_world, args.points_image)
     world, images = markers["points_world"], markers["points_image"]
     names = _camera_names(args.names, len(images), "--points-image")
@@ -593,7 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
                                          "(segments, base and tip polygons), saved into a config")
     an.add_argument("config", type=Path, help="the run's TOML config ([[annotation]] tables "
                                               "may be missing: they are written)")
-    an.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    an.add_argument("--port", type=_port, default=0, help="port on 127.0.0.1 (default: a free one)")
     an.add_argument("--no-browser", dest="browser", action="store_false",
                     help="only print the page's address")
     an.set_defaults(func=cmd_annotate)

@@ -134,3 +134,119 @@ def test_refine_checks_markers_before_tracking(tmp_path, monkeypatch):
         refine("--points-world", str(world), "--points-image", str(cam0))
     with pytest.raises(InputError, match="--marker-weight must be a positive number"):
         refine("--marker-weight", "nan")
+
+
+def test_annotate_port_must_be_a_port_number(capsys):
+    for port in ("-1", "70000", "http"):
+        with pytest.raises(SystemExit) as e:
+            build_parser().parse_args(["annotate", "config.toml", "--port", port])
+        assert e.value.code == 2
+        assert "argument --port: must be a port number, 0-65535" in capsys.readouterr().err
+
+
+def test_annotate_port_in_use_stops_before_the_pyramids(monkeypatch, capsys):
+    import socket
+
+    import octojax.io.annotate
+
+    def no_session(*args, **kwargs):
+        raise AssertionError("built the pyramids before checking the port")
+
+    monkeypatch.setattr(octojax.io.annotate, "AnnotationSession", no_session)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert main(["annotate", "config.toml", "--port", str(port), "--no-browser"]) == 2
+    err = capsys.readouterr().err
+    assert f"--port {port}: cannot serve on 127.0.0.1:{port}" in err and "Traceback" not in err
+
+
+def test_batch_checks_cluster_options_before_any_job(tmp_path, monkeypatch, capsys):
+    import octojax.batch
+
+    def no_jobs(**kwargs):
+        raise AssertionError("submitted SLURM jobs before checking the options")
+
+    monkeypatch.setattr(octojax.batch, "slurm_cluster", no_jobs)
+    (tmp_path / "data" / "rec").mkdir(parents=True)
+    (tmp_path / "data" / "rec" / "config.toml").write_text("")
+    base = ["batch", str(tmp_path / "data"), "--out", str(tmp_path / "out")]
+    for extra in (["--slurm", "--workers", "2"], ["--scheduler", "tcp://h:8786", "--workers", "2"]):
+        assert main(base + extra) == 2
+        assert "--workers is for local runs" in capsys.readouterr().err
+    assert main(base + ["--slurm", "--jobs", "0"]) == 2  # no worker would ever start: a hang
+    assert "--jobs and --slurm-cores must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_synth_does_not_overwrite_a_folder_of_other_files(tmp_path, monkeypatch, capsys):
+    import octojax.synth
+
+    def rendered(*args, **kwargs):
+        raise InputError("rendering")
+
+    monkeypatch.setattr(octojax.synth, "make_scene", rendered)
+    mine = tmp_path / "recording"
+    mine.mkdir()
+    (mine / "config.toml").write_text("# my config\n")
+    (mine / "cam0.avi").write_bytes(b"my video")
+    assert main(["synth", str(mine)]) == 2
+    err = capsys.readouterr().err
+    assert f"{mine}: holds config.toml, cam0.avi" in err and "rendering" not in err
+    assert (mine / "config.toml").read_text() == "# my config\n"
+    (mine / "scene.json").write_text("{}")  # an earlier scene: written over, as documented
+    assert main(["synth", str(mine)]) == 2 and "rendering" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["synth", str(tmp_path / "file")]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_demo_out_that_is_a_file_stops_before_rendering(tmp_path, monkeypatch, capsys):
+    import octojax.demo
+
+    def no_demo(*args, **kwargs):
+        raise AssertionError("rendered before checking --out")
+
+    monkeypatch.setattr(octojax.demo, "run_demo", no_demo)
+    (tmp_path / "file").write_text("")
+    assert main(["demo", "--out", str(tmp_path / "file")]) == 2
+    assert "exists and is not a folder; give --out a folder" in capsys.readouterr().err
+
+
+def test_calibrate_object_does_not_write_over_its_inputs(tmp_path, capsys):
+    X = calibration_frame()
+    x = np.asarray(demo_rig().project(X))
+    np.savetxt(tmp_path / "world.csv", X, delimiter=",")
+    np.savetxt(tmp_path / "cam0.csv", x[:, 0], delimiter=",")
+    marks = (tmp_path / "cam0.csv").read_text()
+    assert main(["calibrate", "object", "--points-world", str(tmp_path / "world.csv"),
+                 "--points-image", str(tmp_path / "cam0.csv"),
+                 "--out", str(tmp_path / "." / "cam0.csv")]) == 2
+    assert "is one of the input files" in capsys.readouterr().err
+    assert (tmp_path / "cam0.csv").read_text() == marks
+
+
+def test_calibrate_checks_out_before_the_fit(tmp_path, capsys):
+    base = ["calibrate", "checkerboard", "--images", str(tmp_path / "none*.png"), "--out"]
+    for out, message in ((tmp_path, "is a folder; give --out a calibration file"),
+                         (tmp_path / "no" / "c.toml", f"its folder {tmp_path / 'no'} does not"),
+                         (tmp_path / "c.txt", "no calibration format has the suffix '.txt'")):
+        assert main(base + [str(out)]) == 2  # not "no images match": --out first
+        assert f"{out}: {message}" in capsys.readouterr().err
+    assert main(base + [str(tmp_path / "c.txt"), "--format", "octojax"]) == 2
+    assert "no images match" in capsys.readouterr().err
+
+
+def test_refine_checks_out_before_tracking(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(octojax.io.config, "load_config", lambda path: SimpleNamespace(
+        videos=("cam0.avi", "cam1.avi")))
+
+    def no_tracking(config):
+        raise AssertionError("read the recording before checking --out")
+
+    monkeypatch.setattr(octojax.pipeline, "load_recording", no_tracking)
+    (tmp_path / "file").write_text("")
+    args = build_parser().parse_args(["refine", "config.toml", "--out", str(tmp_path / "file")])
+    with pytest.raises(InputError, match="exists and is not a folder; give --out a folder"):
+        args.func(args)

@@ -75,8 +75,8 @@ CALIBRATION_FORMATS: tuple[str, ...] = ("octojax", "dlt", "anipose", "opencv")
 
 DLT_ORIGINS: tuple[str, ...] = ("top-left", "bottom-left")
 
-_SUFFIX_FORMATS = {".csv": "dlt", ".yml": "opencv", ".yaml": "opencv", ".xml": "opencv",
-                   ".toml": "toml"}
+SUFFIX_FORMATS = {".csv": "dlt", ".yml": "opencv", ".yaml": "opencv", ".xml": "opencv",
+                  ".toml": "toml"}  # file suffix → calibration format (.toml: read by content)
 _OPENCV_WRITE_SUFFIXES = (".yml", ".yaml", ".xml", ".json")
 _OCTOJAX_TAG = "octojax-calibration"
 _OCTOJAX_VERSION = 1
@@ -242,7 +242,7 @@ def _check_origin(origin):
 
 
 def _infer_format(path: Path) -> str:
-    fmt = _SUFFIX_FORMATS.get(path.suffix.lower())
+    fmt = SUFFIX_FORMATS.get(path.suffix.lower())
     if fmt is None:
         raise InputError(
             f"{path}: cannot infer the calibration format from the suffix {path.suffix!r};"
