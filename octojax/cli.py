@@ -832,6 +832,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"octojax: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback
+        print("\noctojax: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

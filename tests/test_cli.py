@@ -250,3 +250,23 @@ def test_refine_checks_out_before_tracking(tmp_path, monkeypatch, capsys):
     args = build_parser().parse_args(["refine", "config.toml", "--out", str(tmp_path / "file")])
     with pytest.raises(InputError, match="exists and is not a folder; give --out a folder"):
         args.func(args)
+
+
+def test_a_config_that_is_a_folder_or_not_text_is_named(tmp_path, capsys):
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "truth.npz").write_bytes(b"PK\x03\x04\x00\xff\xfe binary")
+    for config, message in ((tmp_path / "scene", "scene: is a folder; give the run's config "
+                             "file"), (tmp_path / "truth.npz", "truth.npz: not a text file")):
+        assert main(["track", str(config), "--out", str(tmp_path / "r")]) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_ctrl_c_is_one_line_and_status_130(monkeypatch, capsys):
+    import octojax.cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(octojax.cli, "cmd_report", interrupted)  # as if stopped mid-report
+    assert main(["report", "somewhere"]) == 130
+    assert capsys.readouterr().err.strip() == "octojax: interrupted"

@@ -80,6 +80,11 @@ def read_npz(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.nda
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: file not found.")
+    with path.open("rb") as fh:
+        magic = fh.read(6)
+    if not magic.startswith(b"PK") and magic != b"\x93NUMPY":  # a zip, or a lone .npy
+        raise InputError(f"{path}: not an .npz archive (the zip of arrays np.savez writes); "
+                         "give the .npz file.")
     try:
         data = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:

@@ -185,10 +185,15 @@ def load_config(path: str | Path, annotations: bool = True) -> Config:
     from octojax.skeleton import BackboneParams
 
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give the run's config file (e.g. "
+                         f"{path / 'config.toml'}).")
     if not path.is_file():
         raise InputError(f"{path}: config file not found.")
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file; give the run's TOML config.") from None
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"{path}: not valid TOML ({e}).") from None
     base = path.parent

@@ -200,6 +200,11 @@ def test_npz_errors(tmp_path):
     bad.write_bytes(b"hello")
     with pytest.raises(InputError, match=r"bad\.npz"):
         read_npz(bad)
+    toml = tmp_path / "calibration.toml"  # e.g. evaluate --truth given the wrong file
+    toml.write_text('format = "octojax-calibration"\n')
+    with pytest.raises(InputError, match=r"calibration\.toml: not an \.npz archive \(the zip "
+                       r"of arrays np\.savez writes\); give the \.npz file\.$"):
+        read_npz(toml)
     whole = write_npz(tmp_path / "whole.npz", a=np.arange(1000.0)).read_bytes()
     bad.write_bytes(whole[: len(whole) // 2])  # a copy cut short
     with pytest.raises(InputError, match=r"bad\.npz: not a readable"):
