@@ -249,7 +249,8 @@ def points_unit(arrays: dict, given: str | None = None, rig=None) -> str:
     "unknown" when none says. An InputError when the result's and the rig's disagree."""
     if given is not None:
         if not isinstance(given, str) or not given.strip():
-            raise InputError(f"`world_unit` must be a unit such as \"mm\"; got {given!r}.")
+            raise InputError(f"`world_unit` (export --units) must be a unit such as \"mm\"; got "
+                             f"{given!r}.")
         return given.strip()
     ours, theirs = arrays.get("units"), None if rig is None else rig.units
     if ours and theirs and ours != theirs:
