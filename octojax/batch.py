@@ -61,6 +61,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from octojax.errors import InputError
+from octojax.io.arrays import json_text
 from octojax.pipeline import track_config
 
 #: the marker of a completed result in ``OUT/<name>/``, written last
@@ -257,7 +258,7 @@ def _accuracy(item: BatchItem, folder: Path) -> dict[str, float]:
         report = evaluate(read_result(folder), truth)
     except ValueError as e:
         raise InputError(f"{truth_path}: {e}") from None
-    (folder / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
+    (folder / "evaluation.json").write_text(json_text(report) + "\n")
     return {c: float(report[part][key]) for c, part, key in _ACCURACY}
 
 
@@ -304,7 +305,7 @@ def _track_one(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
         done = asdict(record) | {"config": str(item.config),
                                  "config_sha256": _digest(item.config),
                                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        _write_text_atomic(folder / DONE, json.dumps(done, indent=2) + "\n")
+        _write_text_atomic(folder / DONE, json_text(done) + "\n")
         return record
     except Exception as e:  # a batch goes on whatever one recording does
         message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"

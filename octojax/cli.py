@@ -312,12 +312,11 @@ def cmd_batch(args) -> int:
 
 
 def cmd_refine(args) -> int:
-    import json
-
     import jax
     import numpy as np
 
     from octojax.io import read_calibration, write_calibration
+    from octojax.io.arrays import json_text
     from octojax.io.config import load_config
     from octojax.io.results import check_output_folder
     from octojax.pipeline import PipelineParams, load_recording, load_silhouettes, track
@@ -373,7 +372,7 @@ def cmd_refine(args) -> int:
                   "rms_px": np.asarray(fit.calibration_rms).tolist()},
               "residuals_before_px": fit.before, "residuals_after_px": fit.after,
               "steps": int(fit.num_steps), "solver": str(fit.result), "cameras": changes}
-    (args.out / "refine.json").write_text(json.dumps(report, indent=2) + "\n")
+    (args.out / "refine.json").write_text(json_text(report) + "\n")
     print(f"backbone residuals: curve {fit.before['curve_px']:.2f} → {fit.after['curve_px']:.2f}"
           f" px, base/tip {fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px "
           f"({int(fit.num_steps)} steps)")
@@ -431,9 +430,8 @@ def cmd_segment(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    import json
-
     from octojax.io import read_npz
+    from octojax.io.arrays import json_text
     from octojax.io.results import read_result, read_run
     from octojax.metrics import evaluate
 
@@ -446,7 +444,7 @@ def cmd_evaluate(args) -> int:
     names = read_run(args.result).get("cameras", [])
     _print_evaluation(report, names)
     path = args.result / "evaluation.json"
-    path.write_text(json.dumps(report, indent=2) + "\n")
+    path.write_text(json_text(report) + "\n")
     print(f"\nwrote {path}")
     return 0
 

@@ -16,7 +16,6 @@ examples and tests of the geometry stage.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +55,7 @@ def run_demo(out_dir: str | Path, preset: str = "reach", difficulty: str = "medi
     (:func:`octojax.io.report.write_report`, with the truth).
     """
     from octojax.io import write_npz
+    from octojax.io.arrays import json_text
     from octojax.io.config import load_config
     from octojax.io.report import write_report
     from octojax.io.results import read_result, write_result
@@ -86,7 +86,7 @@ def run_demo(out_dir: str | Path, preset: str = "reach", difficulty: str = "medi
     written = write_result(result, result_dir, config.to_dict())
     truth = dict(np.load(scene_dir / "truth.npz"))
     report = evaluate(read_result(result_dir), truth)
-    (result_dir / "evaluation.json").write_text(json.dumps(report, indent=2) + "\n")
+    (result_dir / "evaluation.json").write_text(json_text(report) + "\n")
     if write_pictures:
         written |= write_report(result_dir, truth=scene_dir / "truth.npz", progress=progress)
     report["files"] = [str(p) for p in written.values()] + [str(result_dir / "evaluation.json")]

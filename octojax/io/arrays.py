@@ -7,6 +7,7 @@ attributes, sorted keys), so results can be compared or hashed; files load with 
 from __future__ import annotations
 
 import io
+import json
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -106,3 +107,23 @@ def read_npz(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.nda
             f"{', '.join(map(repr, sorted(out))) or 'none'}."
         )
     return out
+
+
+def json_text(obj, indent: int | None = 2) -> str:
+    """``obj`` as strict JSON text: NaN and ±inf (a failed view's metric, a camera without
+    markers) become null, which every JSON reader takes (Python's NaN is not JSON: jq and
+    browsers refuse it). Numpy scalars and arrays become numbers and lists."""
+    def plain(x):
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [plain(v) for v in x]
+        if isinstance(x, np.ndarray):
+            return plain(x.tolist())
+        if isinstance(x, np.generic):
+            x = x.item()
+        if isinstance(x, float) and not np.isfinite(x):
+            return None
+        return x
+
+    return json.dumps(plain(obj), indent=indent, allow_nan=False)

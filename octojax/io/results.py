@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.io.arrays import read_npz, write_npz
+from octojax.io.arrays import json_text, read_npz, write_npz
 
 
 def _versions() -> dict:
@@ -124,7 +124,7 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
         "n_frames": int(len(result.frame)),
     }
     path = out / "run.json"
-    path.write_text(json.dumps(run, indent=2) + "\n")
+    path.write_text(json_text(run) + "\n")
     files["run"] = path
     return files
 

@@ -232,3 +232,14 @@ def test_masks_by_frame_number_and_of_one_size(tmp_path):
     cv2.imwrite(str(folder / "z_last.png"), np.zeros((8, 10), np.uint8))
     with pytest.raises(InputError, match="one size"):
         read_masks(folder)
+
+
+def test_json_text_is_strict_json():
+    import json
+
+    from octojax.io.arrays import json_text
+
+    text = json_text({"rms": np.array([0.2, np.nan]), "n": np.int64(3), "x": [np.inf, 1.5],
+                      "t": (np.float32(0.5),)})
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} is not JSON")) == {
+        "rms": [0.2, None], "n": 3, "x": [None, 1.5], "t": [0.5]}

@@ -33,6 +33,7 @@ from urllib.parse import parse_qs, urlparse
 
 from octojax.errors import InputError
 from octojax.io.annotate.session import AnnotationSession
+from octojax.io.arrays import json_text
 
 _STATIC = {"annotate.js": "text/javascript; charset=utf-8",
            "annotate.css": "text/css; charset=utf-8"}
@@ -102,7 +103,7 @@ class _Handler(BaseHTTPRequestHandler):
         self.wfile.write(body)
 
     def _json(self, data, status: int = 200) -> None:
-        self._send(status, json.dumps(data).encode(), "application/json")
+        self._send(status, json_text(data, indent=None).encode(), "application/json")
 
     def _error(self, message: str, status: int = 400) -> None:
         self.app.log(f"octojax annotate: {message}")
