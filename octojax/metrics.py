@@ -179,14 +179,16 @@ def accuracy_tables(report: dict, names) -> tuple[list[tuple], list[tuple]]:
     """:func:`evaluate`'s figures as table rows, for the CLI and the report: the 3D rows
     (error, world units, % of arm length) and the per-view 2D rows (view, 2D median px,
     2D p95 px, silhouette IoU; empty without 2D figures)."""
+    def f(x, digits=2):  # "-" where undefined: NaN, or null as evaluation.json stores it
+        return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
     b3, tip, base, length = (report[k] for k in ("backbone3d", "tip", "base", "length"))
-    rows3d = [("backbone, median", f"{b3['median']:.2f}", f"{b3['median_percent']:.2f}"),
-              ("backbone, 95th percentile", f"{b3['p95']:.2f}", f"{b3['p95_percent']:.2f}"),
-              ("tip, median", f"{tip['median']:.2f}", f"{tip['median_percent']:.2f}"),
-              ("base, median", f"{base['median']:.2f}", f"{base['median_percent']:.2f}"),
-              ("length error, median", f"{length['median']:.2f}",
-               f"{length['median_percent']:.2f}")]
-    rows2d = [(names[v] if v < len(names) else f"view {v}", f"{e['median']:.2f}",
-               f"{e['p95']:.2f}", f"{report['iou'][v]:.3f}" if "iou" in report else "-")
+    rows3d = [("backbone, median", f(b3["median"]), f(b3["median_percent"])),
+              ("backbone, 95th percentile", f(b3["p95"]), f(b3["p95_percent"])),
+              ("tip, median", f(tip["median"]), f(tip["median_percent"])),
+              ("base, median", f(base["median"]), f(base["median_percent"])),
+              ("length error, median", f(length["median"]), f(length["median_percent"]))]
+    rows2d = [(names[v] if v < len(names) else f"view {v}", f(e["median"]), f(e["p95"]),
+               f(report["iou"][v], 3) if "iou" in report else "-")
               for v, e in enumerate(report.get("backbone2d", []))]
     return rows3d, rows2d

@@ -129,3 +129,21 @@ def test_report_reads_the_videos_frame_by_frame(tmp_path, overlays):
         tracemalloc.stop()
     assert "video frames not available" not in (out / "report.html").read_text()
     assert peaks[1] < 0.25 * V * T * H * W * 4, peaks[1] / 2**20
+
+
+def test_undefined_accuracy_reads_as_a_dash_from_null_or_nan():
+    """evaluation.json holds null where a figure is undefined (every frame failed): the
+    tables show "-", as for NaN in memory, instead of failing to format it."""
+    import json
+
+    from octojax.io.arrays import json_text
+    from octojax.metrics import accuracy_tables
+
+    undefined = {"median": float("nan"), "p95": float("nan"), "median_percent": float("nan"),
+                 "p95_percent": float("nan")}
+    report = {k: dict(undefined) for k in ("backbone3d", "tip", "base", "length")}
+    report |= {"backbone2d": [{"median": 1.5, "p95": float("nan")}], "iou": [float("nan")]}
+    for r in (report, json.loads(json_text(report))):
+        rows3d, rows2d = accuracy_tables(r, ["cam0"])
+        assert all(cell == "-" for row in rows3d for cell in row[1:])
+        assert rows2d == [("cam0", "1.50", "-", "-")]
