@@ -6,7 +6,8 @@ points; with more: the one the others match with the fewest bridged points) is m
 every other view along epipolar lines (:func:`~octojax.geometry.match_curves`);
 each reference point is triangulated from every view where it matched (linear N-view DLT;
 with three or more views, bridged matches are left out where two direct ones remain,
-:func:`~octojax.geometry.triangulate`); the 3D points are smoothed by a robust P-spline and
+:func:`~octojax.geometry.triangulate`; a point behind a camera, or whose rays meet at less than
+``min_parallax``, is dropped); the 3D points are smoothed by a robust P-spline and
 resampled to ``n_points`` equally spaced in arc length, base → tip. Per point, the
 reprojection error is the RMS over views of the distance (pixels) from the point's projection
 to that view's 2D backbone.
@@ -25,7 +26,14 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from octojax.errors import InputError
-from octojax.geometry import Rig, fundamental_from_projections, project, triangulate
+from octojax.geometry import (
+    Rig,
+    depth,
+    fundamental_from_projections,
+    project,
+    triangulate,
+)
+from octojax.geometry.camera import normalize_projection
 from octojax.geometry.curve_matching import match_curves
 from octojax.params import is_int, traced_floats
 from octojax.skeleton.curve import evaluate_spline, fit_smoothing_spline, resample_by_arc_length
@@ -38,6 +46,7 @@ FLAGS = {
     "bridged": 8,  # some matches were interpolated (tangent epipolar lines, missed crossings)
     "ends_unmatched": 16,  # an end of the reference curve found no match: the curve is shorter
     "high_error": 32,  # some points reproject farther than ``max_error`` from a 2D backbone
+    "narrow_rays": 64,  # some points' rays met at less than ``min_parallax``: not triangulated
 }
 INVALID = FLAGS["too_few_views"] | FLAGS["few_matches"]
 
@@ -60,6 +69,9 @@ class ReconstructionParams(eqx.Module):
     max_view_error : pixels; with three or more views, a point that projects farther than
         this from some view's 2D backbone is triangulated again without each view in turn, and
         the version that lies nearest to every backbone is kept.
+    min_parallax : degrees; a point whose rays (from the views it is triangulated from) meet
+        at a smaller angle is not triangulated: its depth is ill-conditioned (nearly coincident
+        cameras), while two views still reproject it exactly.
     """
 
     n_points: int = eqx.field(default=100, static=True)
@@ -72,6 +84,7 @@ class ReconstructionParams(eqx.Module):
     min_matched: float = 0.5
     max_error: float = 5.0
     max_view_error: float = 2.0
+    min_parallax: float = 2.0
 
     def __check_init__(self):
         def check(name, ok, valid):
@@ -83,6 +96,7 @@ class ReconstructionParams(eqx.Module):
                           ("robust_iterations", 0)):
             check(name, lambda v, low=low: is_int(v) and v >= low, f"an integer ≥ {low}")
         check("min_angle", lambda v: 0 <= v < 90, "in [0, 90) (degrees)")
+        check("min_parallax", lambda v: 0 <= v < 90, "in [0, 90) (degrees)")
         check("smoothing", lambda v: 0 < v < math.inf,
               "finite and > 0 (the penalty keeps the spline fit regular where points are missing)")
         check("smoothing_2d", lambda v: 0 <= v < math.inf, "finite and ≥ 0 (0: no refit)")
@@ -166,6 +180,26 @@ def _curve_distances(P, X, curves, valid):
     that view's 2D backbone (curves (V, M, 2), valid (V, M))."""
     proj = jax.vmap(project, in_axes=(0, None))(P, X)  # (V, N, 2)
     return jax.vmap(_polyline_distance)(proj, curves, valid)
+
+
+def _triangulate_checked(P, x, keep, min_parallax):
+    """:func:`triangulate` points (N, 3) from x (N, V, 2) and keep (V, N); NaN where the
+    point lies behind a camera it was triangulated from (an epipolar-consistent match whose
+    rays meet behind the cameras reprojects exactly, yet is no point of the arm) or where its
+    rays meet at less than ``min_parallax`` degrees (those too: the second result, (N,))."""
+    X = triangulate(P, x, jnp.swapaxes(keep, 0, 1))
+    z = jax.vmap(depth, in_axes=(0, None))(P, jnp.where(jnp.isfinite(X), X, 0.0))  # (V, N)
+    front = jnp.all((z > 0) | ~keep, axis=0)
+    # the rays' directions M⁻¹ x (det M > 0: forward), from the pixels, not from X
+    Pn = lax.stop_gradient(normalize_projection(P))
+    xh = jnp.concatenate([jnp.where(keep.T[..., None], x, 0.0), jnp.ones_like(x[..., :1])], -1)
+    rays = jnp.einsum("vij,nvj->vni", jnp.linalg.inv(Pn[:, :, :3]), lax.stop_gradient(xh))
+    rays = rays / jnp.maximum(jnp.linalg.norm(rays, axis=-1, keepdims=True), 1e-30)
+    cos = jnp.einsum("uni,vni->uvn", rays, rays)
+    pair = keep[:, None] & keep[None, :]
+    wide = jnp.any(pair & (cos < jnp.cos(jnp.deg2rad(min_parallax))), axis=(0, 1))
+    narrow = (jnp.sum(keep, axis=0) >= 2) & ~wide
+    return jnp.where((front & wide)[:, None], X, jnp.nan), narrow
 
 
 def _smooth_resample(X, ok, params: ReconstructionParams):
@@ -252,7 +286,7 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
     # arm there) is triangulated from the views that matched it directly, if two remain
     direct = ok & ~(match.bridged & ~is_ref)
     ok = jnp.where((jnp.sum(direct, axis=0) >= 2)[None, :], direct, ok)
-    X = triangulate(P, jnp.swapaxes(x, 0, 1), jnp.swapaxes(ok, 0, 1))  # (N, 3)
+    X, narrow = _triangulate_checked(P, jnp.swapaxes(x, 0, 1), ok, params.min_parallax)
     if V > 2:
         # One wrong match (a pair of views whose baseline runs along the arm) must not pull a
         # point: unless it projects onto every view's backbone within max_view_error, try
@@ -261,19 +295,20 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
         xs = jnp.swapaxes(x, 0, 1)
 
         def worst(keep):  # keep (V, N) → points (N, 3), worst distance to any view's curve
-            Xk = triangulate(P, xs, jnp.swapaxes(keep, 0, 1))
+            Xk, nk = _triangulate_checked(P, xs, keep, params.min_parallax)
             e = _curve_distances(P, jnp.where(jnp.isfinite(Xk), Xk, 0.0), curves, valid)
             e = jnp.where(has_view[:, None], e, 0.0)
             bad = jnp.where(jnp.all(jnp.isfinite(Xk), -1), jnp.max(e, 0), jnp.inf)
-            return Xk, bad
+            return Xk, bad, nk
 
         sets = jnp.concatenate([ok[None], ok[None] & (views[:, None, None] != views[None, :,
                                                                                       None])])
         sets = jnp.where((jnp.sum(sets, axis=1) >= 2)[:, None, :], sets, ok[None])
-        Xs, bad = jax.vmap(worst)(sets)  # (V + 1, N, 3), (V + 1, N)
+        Xs, bad, narrows = jax.vmap(worst)(sets)  # (V + 1, N, 3), (V + 1, N), (V + 1, N)
         pick = jnp.where(bad[0] <= params.max_view_error, 0, jnp.argmin(bad, axis=0))
         X = jnp.take_along_axis(Xs, pick[None, :, None], axis=0)[0]
         ok = jnp.take_along_axis(sets, pick[None, None, :], axis=0)[0]
+        narrow = jnp.take_along_axis(narrows, pick[None, :], axis=0)[0]
     X_ok = jnp.all(jnp.isfinite(X), axis=-1)
 
     n_views = jnp.sum(has_view)
@@ -295,6 +330,7 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
         | jnp.where(bridged, FLAGS["bridged"], 0)
         | jnp.where(frame_ok & ends_missing, FLAGS["ends_unmatched"], 0)
         | jnp.where(frame_ok & jnp.any(err > params.max_error), FLAGS["high_error"], 0)
+        | jnp.where(jnp.any(narrow & v_ref), FLAGS["narrow_rays"], 0)
     ).astype(jnp.int32)
     seg = jnp.sqrt(jnp.sum(jnp.diff(points, axis=0) ** 2, axis=-1) + 1e-24)
     matched = jnp.sum(ok & v_ref[None], axis=1) / jnp.maximum(v_ref.sum(), 1)

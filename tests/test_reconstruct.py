@@ -152,7 +152,8 @@ def test_bad_inputs():
     ("n_points", 1), ("n_points", 100.0), ("min_angle", -1.0), ("min_angle", 90.0),
     ("max_candidates", 0), ("n_basis", 3), ("smoothing", -1.0),
     ("smoothing", 0.0), ("smoothing_2d", -0.3), ("robust_iterations", -1),
-    ("min_matched", 1.5), ("max_error", -1.0), ("max_error", 0.0), ("max_view_error", -1.0)])
+    ("min_matched", 1.5), ("max_error", -1.0), ("max_error", 0.0), ("max_view_error", -1.0),
+    ("min_parallax", -1.0), ("min_parallax", 90.0)])
 def test_bad_params_name_the_field(field, value):
     ReconstructionParams()  # the defaults are valid
     with pytest.raises(InputError, match=f"ReconstructionParams.{field} must be"):

@@ -184,10 +184,13 @@ def _outliers(u, reliable, rate, window: int):
     return reliable & jnp.isfinite(med) & (jnp.abs(u - med) > 3.0 + 3.0 * rate)
 
 
-def _point_at(curve, position):
-    """Points (N, 2) at positions (N,) in segment units along a polyline (M, 2); positions
-    beyond the ends extrapolate along the end segments."""
+def _point_at(curve, position, valid):
+    """Points (N, 2) at positions (N,) in segment units along the polyline (M, 2) through its
+    valid points (M,): a gap is bridged by a straight segment, and positions beyond the valid
+    ends extrapolate along the end segments (never towards an invalid point's placeholder)."""
     M = curve.shape[0]
+    curve = jnp.stack([_bridge(curve[:, d], valid, -jnp.inf, jnp.inf, reach=1)[0]
+                       for d in range(curve.shape[1])], axis=-1)
     k = jnp.clip(jnp.floor(position), 0, M - 2).astype(jnp.int32)
     t = (position - k)[:, None]
     return curve[k] * (1 - t) + curve[k + 1] * t
@@ -273,7 +276,8 @@ def match_curves(
     position, defined = _bridge(jnp.where(reliable, u_i, 0.0), reliable, lo, hi)
     valid = defined & valid1 & jnp.any(reliable)
     position = jnp.where(valid, position, jnp.nan)
-    points = jnp.where(valid[:, None], _point_at(c2, jnp.where(valid, position, 0.0)), jnp.nan)
+    points = jnp.where(valid[:, None],
+                       _point_at(c2, jnp.where(valid, position, 0.0), valid2), jnp.nan)
     angle = jnp.where(ok_i, jnp.rad2deg(jnp.arcsin(jnp.minimum(sin_i, 1 - 1e-7))), 0.0)
     return CurveMatch(points, position, valid, valid & ~crossed, angle)
 

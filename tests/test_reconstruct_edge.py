@@ -1,0 +1,107 @@
+"""Edge cases of the 3D reconstruction (§3.3): gaps, occlusion, cheirality, degenerate rigs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_reconstruct import _relative_errors, _setup
+
+from octojax.geometry import depth, fundamental_from_projections, match_curves, project
+from octojax.reconstruct import FLAGS, reconstruct
+
+
+def test_matches_across_a_gap_of_the_other_curve_stay_on_it():
+    """An invalid point inside curve 2 (a NaN, a point beyond the lens fold) or an occluded
+    tip: a position between the valid vertices next to the gap must not interpolate towards
+    the zeroed placeholder of the invalid one (hundreds of pixels off)."""
+    _, rig, x = _setup("reach", frames=2)
+    F = fundamental_from_projections(rig.P[0], rig.P[1])
+    for gap in (np.arange(100) == 50, np.arange(100) >= 60):
+        match = match_curves(F, x[0, 0], x[1, 0], None, ~gap)
+        ok = np.asarray(match.valid)
+        d = np.linalg.norm(np.asarray(match.points) - x[1, 0], axis=-1)
+        assert ok[:55].all() and d[ok].max() < 1.0, (d[ok].max(), np.argmax(np.where(ok, d, 0)))
+
+
+@pytest.mark.parametrize("gap", ["hole", "occluded_tip"])
+def test_a_gap_in_one_view_leaves_the_curve_accurate(gap):
+    m, rig, x = _setup("reach", frames=2)
+    x, valid = x.copy(), np.ones(x.shape[:-1], bool)
+    if gap == "hole":
+        x[0, :, 50] = np.nan  # the reference is then view 1 (more valid points)
+    else:
+        valid[1, :, 60:] = False
+    result = reconstruct(rig, x, valid)
+    err = _relative_errors(result, m.backbone)
+    assert np.all(np.asarray(result.valid)), np.asarray(result.valid).mean(1)
+    assert err.max() < 0.5, err.max()
+    assert not np.any(np.asarray(result.flags) & FLAGS["high_error"])
+
+
+def test_points_behind_a_camera_do_not_count():
+    """View 1 sees the arm reflected through camera 0's centre: in view 0 it has the same
+    pixels, so every match is epipolar-consistent and reprojects exactly — but the rays meet
+    behind camera 0. No such point may be triangulated."""
+    m, rig, x = _setup("reach", frames=2)
+    C0 = np.asarray(rig.cameras.center)[0]
+    mirrored = 2 * C0 - m.backbone
+    assert np.all(np.asarray(depth(rig.P[0], mirrored)) < 0)
+    curves = np.stack([x[0], np.asarray(project(rig.P[1], jnp.asarray(mirrored)))])
+    result = reconstruct(rig, curves, np.ones(curves.shape[:-1], bool))
+    assert not np.any(np.asarray(result.valid))
+    assert np.all(np.asarray(result.flags) & FLAGS["few_matches"])
+    assert np.all(np.isnan(np.asarray(result.points)))
+
+
+def _narrow_rig(rig, baseline):
+    """Camera 0 of ``rig`` and a copy of it moved ``baseline`` mm sideways."""
+    from octojax.geometry import Camera, Rig
+
+    c = jax.tree.map(lambda a: a[0], rig.cameras)
+    moved = c.translation + jnp.array([baseline, 0.5 * baseline, 0.0])
+    return Rig.from_cameras([Camera(c.focal, c.principal, c.rotation, c.translation, c.skew),
+                             Camera(c.focal, c.principal, c.rotation, moved, c.skew)])
+
+
+@pytest.mark.parametrize("baseline", [0.0, 2.0])
+def test_nearly_coincident_cameras_are_flagged_not_triangulated(baseline):
+    """Rays from cameras 2 mm apart at 400 mm meet at 0.3°: 0.5 px of noise moves the points
+    by more than the arm's length, yet two views reproject exactly. Identical cameras (F = 0)
+    leave the depth undetermined. Neither may give numbers."""
+    m, rig, _ = _setup("reach", frames=2)
+    narrow = _narrow_rig(rig, baseline)
+    x = np.moveaxis(np.asarray(narrow.project(jnp.asarray(m.backbone))), 2, 0)
+    x = x + np.random.default_rng(0).normal(scale=0.5, size=x.shape)
+    result = reconstruct(narrow, x, np.ones(x.shape[:-1], bool))
+    flags = np.asarray(result.flags)
+    assert not np.any(np.asarray(result.valid)) and np.all(np.isnan(np.asarray(result.points)))
+    assert np.all(flags & FLAGS["few_matches"]) and np.all(flags & FLAGS["narrow_rays"]), flags
+    # a 40 mm baseline (6°) still reconstructs
+    wide = _narrow_rig(rig, 40.0)
+    x = np.moveaxis(np.asarray(wide.project(jnp.asarray(m.backbone))), 2, 0)
+    result = reconstruct(wide, x, np.ones(x.shape[:-1], bool))
+    assert np.all(np.asarray(result.valid)) and _relative_errors(result, m.backbone).max() < 0.5
+
+
+def test_gradients_finite_at_degenerate_frames():
+    """The calibration refinement differentiates through every frame, failed ones included:
+    a view with no valid point, a curve of one repeated point, a match behind a camera."""
+    m, rig, x = _setup("reach", frames=3)
+    x, valid = x.copy(), np.ones(x.shape[:-1], bool)
+    valid[1, 0] = False
+    x[1, 1] = x[1, 1, 30]
+    mirrored = 2 * np.asarray(rig.cameras.center)[0] - m.backbone[2]
+    x[1, 2] = np.asarray(project(rig.P[1], jnp.asarray(mirrored)))
+    cams = rig.cameras
+
+    def loss(translation):
+        moved = type(rig)(cams.__class__(cams.focal, cams.principal, cams.rotation, translation,
+                                         cams.skew, cams.distortion))
+        out = reconstruct(moved, x, valid)
+        ok = jnp.all(jnp.isfinite(out.points), axis=(-2, -1))
+        err = out.reprojection_error
+        return (jnp.sum(jnp.where(ok[:, None, None], out.points, 0.0) ** 2)
+                + jnp.sum(jnp.where(jnp.isfinite(err), err, 0.0)))
+
+    g = jax.grad(loss)(cams.translation)
+    assert np.all(np.isfinite(np.asarray(g)))
