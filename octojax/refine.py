@@ -50,7 +50,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from octojax.errors import InputError
 from octojax.geometry import Rig, project, refine_calibration, triangulate
-from octojax.geometry.refine import Loss, robust_weights
+from octojax.geometry.refine import Loss, check_fit_options, robust_weights
 from octojax.params import traced_floats
 from octojax.reconstruct import (
     ReconstructionParams,
@@ -155,9 +155,9 @@ class RigRefinement(eqx.Module):
     rig : the refined cameras; scale : the factor applied for ``known_length`` (1 without);
     before, after : :meth:`BackboneResiduals.rms` figures of the initial and refined rigs
     (pixels); calibration_rms : (V,) RMS reprojection error of the calibration points (pixels;
-    zeros without points); num_steps, result : the optimiser's; curves3d : with
-    ``method="curves"``, the fitted 3D backbones (T, K, 3), base → tip, in the refined rig's
-    world units (zeros in frames without one); else None.
+    zeros without points, NaN for a camera that sees none of them); num_steps, result : the
+    optimiser's; curves3d : with ``method="curves"``, the fitted 3D backbones (T, K, 3), base →
+    tip, in the refined rig's world units (zeros in frames without one); else None.
     """
 
     rig: Rig
@@ -295,7 +295,9 @@ def refine_rig(
     points_world, points_image : a calibration object's known points (M, 3) and their
         observed pixels (V, M, 2) (NaN where not seen), optional; they fix the scale.
     known_length : without calibration points, the arm's length in world units (e.g. mm):
-        sets the scale. Without either, the scale of the initial rig's baseline is kept.
+        sets the scale. Without either, the scale of the initial rig's baseline is kept. With
+        the rig's ``units`` known, a length ×3 or more off the initial rig's backbones is
+        refused (a length in another unit would leave the rig labelled with the old one).
     refine_intrinsics : refine focal lengths and principal points too (poses always).
     end_weight : weight of the base and tip residuals relative to one curve point's.
     calibration_weight : weight of each calibration point's residual relative to one curve
@@ -339,15 +341,40 @@ def refine_rig(
         raise InputError(f"calibration points: `points_world` must be (M, 3), finite, and "
                          f"`points_image` (V={len(rig)}, M, 2), NaN where not seen; got "
                          f"{np.shape(points_world)} and {np.shape(points_image)}.")
+    if with_points and not np.any(np.all(np.isfinite(points_image), axis=-1)):
+        # unseen markers fix nothing, and the gauge is then held by nothing either
+        raise InputError("calibration points: none is seen by any camera (`points_image` is "
+                         "NaN everywhere); give the pixels where each camera sees them.")
     if not (np.isfinite(calibration_weight) and calibration_weight > 0):
         raise InputError(f"`calibration_weight` must be a positive number; got "
                          f"{calibration_weight}.")
     if n_curve_points < 3:
         raise InputError(f"`n_curve_points` must be at least 3; got {n_curve_points}.")
+    check_fit_options(loss_scale, max_steps)
+    if not (np.isfinite(end_weight) and end_weight >= 0):
+        raise InputError(f"`end_weight` must be a number ≥ 0; got {end_weight}.")
+    if intrinsics_prior is not None and not (
+            np.shape(intrinsics_prior) == (2,) and np.all(np.isfinite(intrinsics_prior))
+            and np.all(np.asarray(intrinsics_prior, float) > 0)):
+        raise InputError(f"`intrinsics_prior` must be None or (relative std of the focal "
+                         f"lengths, std of the principal point in pixels), both positive; got "
+                         f"{intrinsics_prior}.")
     before = backbone_residuals(rig, curves, valid, params)
     if not np.any(np.asarray(before.frame_ok)):
         raise InputError("no frame has a 3D backbone with the initial rig: check the 2D "
                          "backbones and that the rig's cameras are in the right order.")
+    if known_length is not None and rig.units is not None:
+        lengths = np.asarray(reconstruct(rig, curves, valid, params).length)
+        median = float(np.median(lengths[np.isfinite(lengths)]))
+        # the initial rig's scale is its units' to within percent: a factor of 3 or more is
+        # a length in another unit, which would leave the refined rig rescaled but still
+        # labelled with the old unit
+        if not 1 / 3 < float(known_length) / median < 3:
+            raise InputError(
+                f"`known_length` {known_length} is ×{float(known_length) / median:.3g} the "
+                f"backbones' median length with the initial rig ({median:.4g} {rig.units}): "
+                f"give it in the rig's units ({rig.units}), or use a rig without units to "
+                f"rescale it into another.")
     cams0 = rig.cameras
     prior = intrinsics_prior if refine_intrinsics else None
     dtype = curves.dtype
@@ -390,5 +417,7 @@ def refine_rig(
         curves3d = ba.points_world.reshape(curves.shape[1], n_curve_points, 3) * scale
     r = extra.calibration(ba.cameras)
     calibration_rms = jnp.sqrt(jnp.sum(r * r, axis=(1, 2)) / jnp.maximum(seen.sum(1), 1))
+    if with_points:  # a camera that sees none of the markers has no error to report, not 0
+        calibration_rms = jnp.where(jnp.asarray(seen.sum(1) > 0), calibration_rms, jnp.nan)
     return RigRefinement(refined, scale, before.rms(), after.rms(), calibration_rms, ba.num_steps,
                          ba.result, curves3d=curves3d)

@@ -315,6 +315,7 @@ def refine_calibration(
     check_finite("points_world", points_world)
     _distortion_mask(distortion)
     robust_weights(jnp.ones(()), loss, loss_scale)  # validates `loss`
+    check_fit_options(loss_scale, max_steps)
     x = jnp.asarray(points_image)
     vis = jnp.all(jnp.isfinite(x), axis=-1) if visible is None else jnp.asarray(visible, bool)
     if vis.shape != x.shape[:2]:
@@ -336,6 +337,15 @@ def refine_calibration(
         _check_converged(ba.result, "refine_calibration", ba.rms,
                          " per camera: the largest points to the camera at fault")
     return ba
+
+
+def check_fit_options(loss_scale, max_steps) -> None:
+    """A loss scale of 0 or NaN makes every residual NaN (the solver stops at once, the cameras
+    unchanged); no step refines nothing."""
+    if not (np.isfinite(loss_scale) and loss_scale > 0):
+        raise InputError(f"`loss_scale` must be a positive number of pixels; got {loss_scale}.")
+    if not max_steps >= 1:
+        raise InputError(f"`max_steps` must be at least 1; got {max_steps}.")
 
 
 def _value_and_jacobian(fn, z):

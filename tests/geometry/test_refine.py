@@ -112,3 +112,14 @@ def test_camera_without_observations_has_nan_rms():
     obs[2] = np.nan
     rms = np.asarray(refine_calibration(rig.cameras, obs, X, refine_points=False).rms)
     assert rms[0] < 1e-6 and rms[1] < 1e-6 and np.isnan(rms[2])
+
+
+@pytest.mark.parametrize("options", [{"loss_scale": 0.0}, {"loss_scale": float("nan")},
+                                     {"max_steps": 0}])
+def test_refine_calibration_refuses_parameters_that_cannot_refine(options):
+    rng = np.random.default_rng(4)
+    rig = random_rig(rng, V=2)
+    X = random_points(rng, 10)
+    obs = jnp.swapaxes(rig.project(X), 0, 1)
+    with pytest.raises(InputError, match=next(iter(options))):
+        refine_calibration(rig.cameras, obs, X, refine_points=False, throw=False, **options)

@@ -1,0 +1,68 @@
+"""Edge cases of calibration refinement (octojax.refine, octojax.geometry.refine)."""
+
+import numpy as np
+import pytest
+from test_refine_rig import PARAMS, _scene
+
+from octojax.errors import InputError
+from octojax.refine import refine_rig
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return _scene(views=2, frames=3)
+
+
+@pytest.mark.parametrize("options", [
+    {"loss_scale": 0.0}, {"loss_scale": -2.0}, {"loss_scale": float("nan")},
+    {"end_weight": float("nan")}, {"end_weight": -1.0},
+    {"intrinsics_prior": (0.0, 2.0)}, {"intrinsics_prior": (0.02, float("nan"))},
+    {"max_steps": 0}])
+def test_refine_rig_refuses_parameters_that_cannot_refine(scene, options):
+    """A loss scale of 0 or NaN, a NaN end weight or a zero prior std made every residual NaN:
+    the solver stopped at once ("linear solver received non-finite input") and the unchanged
+    rig came back as the refinement (throw=False); max_steps=0 did no step at all."""
+    _, rig, x, valid = scene
+    with pytest.raises(InputError, match=next(iter(options))):
+        refine_rig(rig, x, valid, params=PARAMS, **options)
+
+
+def test_markers_seen_by_no_camera_are_refused(scene):
+    """Calibration points none of which is seen (every pixel NaN) fixed nothing: the gauge was
+    free (camera 0 moved 10 mm, the 0–1 baseline changed by 2 %) and every camera reported a
+    marker error of 0 px."""
+    _, rig, x, valid = scene
+    world = np.random.default_rng(0).uniform(-50, 50, size=(6, 3))
+    with pytest.raises(InputError, match="seen"):
+        refine_rig(rig, x, valid, params=PARAMS, points_world=world,
+                   points_image=np.full((2, 6, 2), np.nan))
+
+
+def test_known_length_in_another_unit_is_refused(scene):
+    """A rig in mm and the arm's length in metres: the refined rig was scaled by 1/1000 and
+    still said mm (its tracks, NWB and movement exports then 1000× off)."""
+    m, rig, x, valid = scene
+    mm = rig.replace(units="mm")
+    length = float(np.median(m.length))
+    with pytest.raises(InputError, match="mm"):
+        refine_rig(mm, x, valid, params=PARAMS, known_length=length / 1000)
+
+
+def test_a_camera_without_markers_has_no_marker_error_and_the_rig_keeps_its_fields(scene):
+    """Markers seen by camera 0 only: camera 1's marker error was reported as 0 px (as if it
+    fitted them perfectly); it is NaN, as `refine_calibration`'s RMS of a camera without
+    observations. The refined rig keeps the names, image sizes and units of the input."""
+    m, rig, x, valid = scene
+    rig = rig.replace(names=("left", "right"), image_sizes=((640, 480), (800, 600)),
+                      units="mm")
+    pts = m.backbone.reshape(-1, 3)
+    world = pts.min(0) + np.random.default_rng(5).uniform(size=(8, 3)) * np.ptp(pts, 0)
+    image = np.array(np.moveaxis(np.asarray(rig.project(world)), 1, 0))
+    image[1] = np.nan
+    fit = refine_rig(rig, x, valid, points_world=world, points_image=image, params=PARAMS,
+                     method="curves", max_steps=3, calibration_weight=1.0)
+    rms = np.asarray(fit.calibration_rms)
+    assert rms[0] < 0.5 and np.isnan(rms[1]), rms
+    assert (fit.rig.names, fit.rig.image_sizes, fit.rig.units) == (
+        rig.names, rig.image_sizes, rig.units)
+    assert np.all(np.isfinite(np.asarray(fit.rig.P)))
