@@ -314,6 +314,7 @@ def cmd_batch(args) -> int:
 def cmd_refine(args) -> int:
     import jax
     import numpy as np
+    import optimistix as optx
 
     from octojax.io import read_calibration, write_calibration
     from octojax.io.arrays import json_text
@@ -374,8 +375,14 @@ def cmd_refine(args) -> int:
               "steps": int(fit.num_steps), "solver": str(fit.result), "cameras": changes}
     (args.out / "refine.json").write_text(json_text(report) + "\n")
     print(f"backbone residuals: curve {fit.before['curve_px']:.2f} → {fit.after['curve_px']:.2f}"
-          f" px, base/tip {fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px "
-          f"({int(fit.num_steps)} steps)")
+          f" px, base/tip {fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px over "
+          f"{fit.before['frames']} → {fit.after['frames']} frames ({int(fit.num_steps)} steps)")
+    if fit.after["frames"] < fit.before["frames"]:
+        log.warning("the refined cameras reconstruct %d frames, the initial %d: the residuals "
+                    "after are over fewer frames", fit.after["frames"], fit.before["frames"])
+    if not bool(fit.result == optx.RESULTS.successful):
+        log.warning("the refinement did not converge (%s); the cameras written are its last "
+                    "step's: check refine.json, or give --max-steps more", fit.result)
     rows = [(n, " ".join(f"{x:+.2f}" for x in c["focal_%"]),
              " ".join(f"{x:+.1f}" for x in c["principal_px"]), f"{c['centre_mm']:.1f}")
             for n, c in changes.items()]

@@ -77,12 +77,14 @@ class BackboneResiduals(eqx.Module):
     frame_ok: Bool[Array, " T"]
 
     def rms(self) -> dict[str, float]:
-        """RMS of the curve and end residuals over the frames with a 3D backbone (pixels)."""
+        """RMS of the curve and end residuals over the frames with a 3D backbone (pixels), and
+        how many frames those are (``frames``: a rig that loses frames is measured over
+        fewer, so before and after compare only with it)."""
         ok = np.asarray(self.frame_ok)
         curve, ends = np.asarray(self.curve)[ok], np.asarray(self.ends)[:, ok]
         return {"curve_px": float(np.sqrt(np.mean(curve**2))) if curve.size else float("nan"),
                 "ends_px": float(np.sqrt(np.mean(np.sum(ends**2, -1)))) if ends.size
-                else float("nan")}
+                else float("nan"), "frames": int(ok.sum())}
 
 
 def backbone_residuals(

@@ -224,6 +224,7 @@ def test_refine_command_writes_a_calibration_and_a_report(demo, tmp_path, capsys
     for key in ("curve_px", "ends_px"):
         assert np.isfinite(report["residuals_before_px"][key])
         assert np.isfinite(report["residuals_after_px"][key])
+    assert report["residuals_before_px"]["frames"] == report["residuals_after_px"]["frames"] >= 1
     refined, initial = read_calibration(out / "calibration_refined.toml"), read_calibration(
         load_config(cfg).calibration)
     assert refined.names == initial.names and refined.image_sizes == initial.image_sizes
