@@ -268,6 +268,10 @@ def cmd_export(args) -> int:
     return 0
 
 
+_SLURM_DEFAULTS = {"jobs": 1, "slurm_cores": 4, "slurm_memory": "16GB",
+                   "slurm_walltime": "01:00:00"}
+
+
 def cmd_batch(args) -> int:
     from octojax.batch import find_recordings, run_batch, slurm_cluster
 
@@ -279,6 +283,14 @@ def cmd_batch(args) -> int:
     if args.workers is not None and (args.slurm or args.scheduler is not None):
         raise InputError("--workers is for local runs; a Dask cluster (--scheduler, --slurm) "
                          "has its own workers: leave --workers out, or run locally.")
+    given = [f"--{k.replace('_', '-')}" for k in (*_SLURM_DEFAULTS, "slurm_queue",
+                                                  "slurm_account", "slurm_extra")
+             if getattr(args, k) is not None]
+    if given and not args.slurm:
+        raise InputError(f"{', '.join(given)}: options of the SLURM jobs, which only --slurm "
+                         "starts; add --slurm, or leave them out.")
+    for k, default in _SLURM_DEFAULTS.items():
+        setattr(args, k, default if getattr(args, k) is None else getattr(args, k))
     if args.slurm and not (args.jobs >= 1 and args.slurm_cores >= 1):
         raise InputError(f"--jobs and --slurm-cores must be at least 1; got --jobs {args.jobs},"
                          f" --slurm-cores {args.slurm_cores}.")
@@ -721,10 +733,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a Dask scheduler, e.g. tcp://host:8786 (needs octojax[cluster])")
     where.add_argument("--slurm", action="store_true",
                        help="start Dask workers as SLURM jobs (dask-jobqueue, octojax[cluster])")
-    ba.add_argument("--jobs", type=int, default=1, help="SLURM jobs (Dask workers, default 1)")
-    ba.add_argument("--slurm-cores", type=int, default=4, help="CPUs per job (default 4)")
-    ba.add_argument("--slurm-memory", default="16GB", help="memory per job (default 16GB)")
-    ba.add_argument("--slurm-walltime", default="01:00:00",
+    # None: not given (the defaults are _SLURM_DEFAULTS), so that they can be refused
+    # without --slurm instead of being ignored
+    ba.add_argument("--jobs", type=int, default=None, help="SLURM jobs (Dask workers, default 1)")
+    ba.add_argument("--slurm-cores", type=int, default=None, help="CPUs per job (default 4)")
+    ba.add_argument("--slurm-memory", default=None, help="memory per job (default 16GB)")
+    ba.add_argument("--slurm-walltime", default=None,
                     help="time limit per job, HH:MM:SS (default 01:00:00)")
     ba.add_argument("--slurm-queue", default=None, help="SLURM partition (-p)")
     ba.add_argument("--slurm-account", default=None, help="SLURM account (-A)")

@@ -177,6 +177,10 @@ def test_batch_checks_cluster_options_before_any_job(tmp_path, monkeypatch, caps
         assert "--workers is for local runs" in capsys.readouterr().err
     assert main(base + ["--slurm", "--jobs", "0"]) == 2  # no worker would ever start: a hang
     assert "--jobs and --slurm-cores must be at least 1" in capsys.readouterr().err
+    # SLURM options without --slurm were ignored, the batch running locally instead
+    assert main(base + ["--jobs", "8", "--slurm-memory", "64GB"]) == 2
+    assert ("--jobs, --slurm-memory: options of the SLURM jobs, which only --slurm starts"
+            in capsys.readouterr().err)
     assert not (tmp_path / "out").exists()
 
 
