@@ -68,7 +68,8 @@ class ReconstructionParams(eqx.Module):
     max_error : pixels; points reprojecting farther from a 2D backbone are marked invalid.
     max_view_error : pixels; with three or more views, a point that projects farther than
         this from some view's 2D backbone is triangulated again without each view in turn, and
-        the version that lies nearest to every backbone is kept.
+        the version that lies nearest to the backbones is kept (to every view's; for a version
+        still triangulated from three or more views, to those of the views it keeps).
     min_parallax : degrees; a point whose rays (from the views it is triangulated from) meet
         at a smaller angle is not triangulated: its depth is ill-conditioned (nearly coincident
         cameras), while two views still reproject it exactly.
@@ -292,19 +293,26 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
         # point: unless it projects onto every view's backbone within max_view_error, try
         # leaving each view out, and keep the version nearest to all backbones (any two views
         # agree with their own match; the others arbitrate).
+        # A version without view i that is still triangulated from three or more views is
+        # scored over the views it keeps: one bad view (a shifted or mistraced curve) is then
+        # outvoted, not allowed to arbitrate against its own removal. From two views, any
+        # triangulation reprojects onto both exactly: the views left out stay the arbiters.
         xs = jnp.swapaxes(x, 0, 1)
 
-        def worst(keep):  # keep (V, N) → points (N, 3), worst distance to any view's curve
+        def worst(keep, judges):  # keep, judges (V, N) → points (N, 3), worst distance
             Xk, nk = _triangulate_checked(P, xs, keep, params.min_parallax)
             e = _curve_distances(P, jnp.where(jnp.isfinite(Xk), Xk, 0.0), curves, valid)
-            e = jnp.where(has_view[:, None], e, 0.0)
+            e = jnp.where(judges, e, 0.0)
             bad = jnp.where(jnp.all(jnp.isfinite(Xk), -1), jnp.max(e, 0), jnp.inf)
             return Xk, bad, nk
 
-        sets = jnp.concatenate([ok[None], ok[None] & (views[:, None, None] != views[None, :,
-                                                                                      None])])
+        left_out = views[:, None] != views[None, :]  # (V, V): row i, all views but i
+        sets = jnp.concatenate([ok[None], ok[None] & left_out[:, :, None]])
         sets = jnp.where((jnp.sum(sets, axis=1) >= 2)[:, None, :], sets, ok[None])
-        Xs, bad, narrows = jax.vmap(worst)(sets)  # (V + 1, N, 3), (V + 1, N), (V + 1, N)
+        kept = jnp.concatenate([jnp.ones((1, V), bool), left_out]) & has_view[None]
+        judges = jnp.where((jnp.sum(sets, axis=1) >= 3)[:, None, :], kept[:, :, None],
+                           has_view[None, :, None])  # (V + 1, V, N)
+        Xs, bad, narrows = jax.vmap(worst)(sets, judges)  # (V + 1, N, 3), (V + 1, N) × 2
         pick = jnp.where(bad[0] <= params.max_view_error, 0, jnp.argmin(bad, axis=0))
         X = jnp.take_along_axis(Xs, pick[None, :, None], axis=0)[0]
         ok = jnp.take_along_axis(sets, pick[None, None, :], axis=0)[0]

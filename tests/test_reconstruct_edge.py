@@ -105,3 +105,36 @@ def test_gradients_finite_at_degenerate_frames():
 
     g = jax.grad(loss)(cams.translation)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def _shifted_view_errors(preset, bad, seed=0, shift=25.0):
+    """Four views, view ``bad``'s 2D curve moved ``shift`` px (a mistraced or miscalibrated
+    view): the errors (frames, N) as % of the arm's length, and the validity."""
+    m, rig, x = _setup(preset, views=4, frames=4, seed=seed)
+    x = x.copy()
+    if bad is not None:
+        x[bad] += shift * np.array([1.0, 0.6]) / np.hypot(1.0, 0.6)
+    result = reconstruct(rig, x, np.ones(x.shape[:-1], bool))
+    return _relative_errors(result, m.backbone), np.asarray(result.valid)
+
+
+@pytest.mark.parametrize("preset, bad", [("reach", 2), ("curl", 3)])
+def test_one_shifted_view_of_four_is_outvoted(preset, bad):
+    """A point that misses a backbone is triangulated again without each view in turn; a
+    version still triangulated from three views is scored over those three, so the one bad
+    view is outvoted instead of judging its own removal. Before, the median point was
+    1.3–2.7 % of the arm off and valid points up to 2.5–6.5 % (view 2 of reach, view 3 of
+    curl, seed 0); now < 0.01 % and < 1.3 %. (Where another view's epipolar line runs along
+    the arm, only two good views remain: two against one, as with three views, is not
+    settled by reprojection, and some points stay off.)"""
+    err, valid = _shifted_view_errors(preset, bad)
+    assert np.median(err) < 0.1, np.median(err)
+    assert np.mean(err > 1.0) < 0.15, np.mean(err > 1.0)
+    assert valid.any() and err[valid].max() < 1.5, err[valid].max()
+
+
+def test_four_clean_views_stay_accurate():
+    """The leave-one-out scoring leaves clean views alone (the same shapes as above)."""
+    for preset in ("reach", "swing"):
+        err, valid = _shifted_view_errors(preset, None)
+        assert valid.all() and err.max() < 0.6, (preset, err.max())
