@@ -35,6 +35,8 @@ from octojax.errors import InputError
 from octojax.io.annotate.session import AnnotationSession
 from octojax.io.arrays import json_text
 
+MAX_BODY = 1 << 24  # bytes: a request's JSON (clicks and polygons) is a few kB
+
 _STATIC = {"annotate.js": "text/javascript; charset=utf-8",
            "annotate.css": "text/css; charset=utf-8"}
 
@@ -112,7 +114,7 @@ class _Handler(BaseHTTPRequestHandler):
     def _body(self) -> dict:
         try:
             data = json.loads(self._raw or b"{}")
-        except json.JSONDecodeError as err:
+        except (ValueError, RecursionError) as err:  # (not UTF-8; nested too deep)
             raise InputError(f"the request is not JSON ({err}).") from None
         if not isinstance(data, dict):
             raise InputError("the request must be a JSON object.")
@@ -135,9 +137,13 @@ class _Handler(BaseHTTPRequestHandler):
         except ValueError:
             n = -1
         # the whole body is read before anything else: left on a keep-alive connection it
-        # would be taken for the start of the next request
-        self._raw = self.rfile.read(n) if n > 0 else b""
+        # would be taken for the start of the next request (one too large closes it instead)
+        self._raw = self.rfile.read(n) if 0 < n <= MAX_BODY else b""
         try:
+            if n > MAX_BODY:  # (unread: the connection closes after the reply)
+                self.close_connection = True
+                return self._error(f"the request is too large ({n} bytes; at most {MAX_BODY}).",
+                                   413)
             port = self.app.httpd.server_address[1]
             if self.headers.get("Host") not in (f"127.0.0.1:{port}", f"localhost:{port}"):
                 return self._json({"error": "this server answers only to 127.0.0.1"}, 403)
@@ -193,7 +199,7 @@ class _Handler(BaseHTTPRequestHandler):
                 b = self._body()
                 try:
                     x, y, f = float(b["x"]), float(b["y"]), int(b["frame"])
-                except (KeyError, TypeError, ValueError):
+                except (KeyError, TypeError, ValueError, OverflowError):
                     raise InputError("toggle needs numbers x, y and frame.") from None
                 return self._json(session.toggle(v, x, y, f))
             if what == "propose" and method == "POST":

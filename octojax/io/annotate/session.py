@@ -130,7 +130,7 @@ def _points(value, ncols: int, what: str) -> np.ndarray:
     form = "[x, y]" if ncols == 2 else "[x, y, frame]"
     try:
         a = np.asarray(value if value is not None else [], float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # (an integer too large for a float)
         a = None
     if a is not None and a.size == 0:
         return np.zeros((0, ncols))
@@ -189,6 +189,7 @@ class AnnotationSession:
         from octojax.io.config import read_annotations
 
         doc = tomllib.loads(self.path.read_text())
+        self._basis = _basis(doc)
         if "annotation" not in doc:
             return None
         try:
@@ -261,6 +262,10 @@ class AnnotationSession:
                 level = auto_level(view.pyramid, loc) if len(loc) else view.proposal.level
             else:
                 level = min(int(saved.level), view.n_levels)
+                if level < saved.level:
+                    self.warnings.append(f"{view.name}: the saved level {saved.level} is above "
+                                         f"this pyramid's {view.n_levels} levels; level "
+                                         f"{level} is shown (and saved unless changed).")
         clicks = np.asarray(saved.clicks, float).reshape(-1, 3)
         try:
             self._check_clicks(view, clicks)
@@ -365,7 +370,7 @@ class AnnotationSession:
             if isinstance(level, bool) or not isinstance(level, int | float):
                 raise InputError(f"{view.name}: level must be a number, one of this view's "
                                  f"pyramid levels 1–{view.n_levels}; got {level!r}.")
-            if not np.isfinite(level) or level != int(level) or not 1 <= level <= view.n_levels:
+            if not 1 <= level <= view.n_levels or level != int(level):  # NaN fails too
                 raise InputError(f"{view.name}: level {level} is out of range; this view's "
                                  f"pyramid has levels 1–{view.n_levels}.")
             new.level, new.auto = int(level), False
@@ -526,14 +531,27 @@ class AnnotationSession:
     def save(self) -> Path:
         """Write every view's annotation into the config's [[annotation]] tables. Raises
         InputError (and writes nothing) when a view has an error or an incomplete annotation,
-        or when the written config would not load."""
+        when the config's [recording] or [segmentation] changed on disk since it was read, or
+        when the written config would not load (or cannot be written)."""
         from octojax.io.config import load_config
 
         for view in self.views:
             if view.error is not None:
                 raise InputError(f"not saved: {view.error}")
             self._check_complete(view)
-        doc = tomlkit.parse(self.path.read_text())
+        try:  # as it is on disk now: edits made there meanwhile are kept
+            text = self.path.read_text()
+            if _basis(tomllib.loads(text)) != self._basis:
+                raise InputError(f"not saved: {self.path}'s [recording] or [segmentation] "
+                                 "changed on disk since `octojax annotate` read it, and the "
+                                 "annotations were made for the old ones; undo that change "
+                                 "and save again, or start `octojax annotate` again.")
+            doc = tomlkit.parse(text)
+        except OSError as err:
+            raise InputError(f"not saved: {self.path} could not be read ({err}).") from None
+        except ValueError as err:  # not UTF-8, not TOML (tomllib's and tomlkit's errors)
+            raise InputError(f"not saved: {self.path} is no longer valid TOML ({err}); fix it "
+                             "and save again.") from None
         tables = doc.get("annotation")
         if not isinstance(tables, tomlkit.items.AoT) or len(tables) != len(self.views):
             if "annotation" in doc:
@@ -551,17 +569,27 @@ class AnnotationSession:
             table["distal_polygon"] = point_rows(s.distal)
         text = tomlkit.dumps(doc)
         tmp = self.path.with_name(f".{self.path.name}.annotate.tmp")
-        tmp.write_text(text)
-        try:
+        try:  # a temporary file replaces the config only once it is whole and loads
+            tmp.write_text(text)
             load_config(tmp)
             shutil.copymode(self.path, tmp)
             os.replace(tmp, self.path)
         except InputError as err:
             raise InputError(f"not saved: {self.path} with these annotations would not load "
                              f"({str(err).replace(str(tmp), str(self.path))}).") from None
+        except OSError as err:
+            raise InputError(f"not saved: {self.path} could not be written ({err}).") from None
         finally:
             tmp.unlink(missing_ok=True)
         return self.path
+
+
+def _basis(doc: dict) -> tuple:
+    """What a parsed config's annotations are relative to: its videos, frames and
+    segmentation."""
+    rec = doc.get("recording")
+    rec = rec if isinstance(rec, dict) else {}
+    return rec.get("videos"), rec.get("frames"), doc.get("segmentation")
 
 
 def _png(image: np.ndarray) -> bytes:
