@@ -193,23 +193,16 @@ def _fit_camera(cam0, X, x, distortion, fix_skew, max_steps, rtol, atol):
 
 def _intrinsics_std(residuals, y, focal_scale):
     """Linearised standard errors of (fx, fy, cx, cy) in pixels at the solution ``y`` (a dict
-    of scaled deltas whose first fields are focal and principal); see :class:`CameraFit`."""
-    y = jax.lax.stop_gradient(y)
-    names = ["focal", "principal"] + [n for n in y if n not in _INTRINSIC]
-    sizes = [y[n].size for n in names]
-
-    def unravel(flat):
-        parts = jnp.split(flat, np.cumsum(sizes)[:-1])
-        return {n: p.reshape(y[n].shape) for n, p in zip(names, parts, strict=True)}
-
-    flat = jnp.concatenate([y[n].reshape(-1) for n in names])
-    J = jax.jacfwd(lambda f: residuals(unravel(f)).reshape(-1))(flat)  # (2N, p)
+    of scaled deltas); see :class:`CameraFit`."""
+    flat, unravel = ravel_pytree(jax.lax.stop_gradient(y))
+    r, J = _value_and_jacobian(lambda f: residuals(unravel(f)).reshape(-1), flat)  # (2N, p)
+    # fx, fy, cx, cy in that order: ravel_pytree takes the keys sorted, focal before principal
+    intrinsic = np.concatenate([np.full(np.size(y[n]), n in _INTRINSIC) for n in sorted(y)])
     free = jnp.sum(J * J, axis=0) > 0  # masked distortion terms have zero columns
-    r = residuals(y).reshape(-1)
     dof = jnp.maximum(r.size - jnp.sum(free), 1)
     H = J.T @ J + jnp.diag(jnp.where(free, 0.0, 1.0))
     cov = jnp.linalg.inv(H) * (r @ r / dof)
-    return jnp.sqrt(jnp.clip(jnp.diag(cov)[:4], 0.0)) * focal_scale
+    return jnp.sqrt(jnp.clip(jnp.diag(cov)[intrinsic], 0.0)) * focal_scale
 
 
 class BundleAdjustment(eqx.Module):
