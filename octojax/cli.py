@@ -474,7 +474,7 @@ def cmd_synth(args) -> int:
     from octojax.io.scene import write_scene
     from octojax.synth import make_scene
 
-    _check_synth_folder(args.outdir, args.views)
+    _check_synth_folder(args.outdir)
     t0 = time.perf_counter()
     log.info("rendering %s (%s), %d views x %d frames, seed %d", args.preset, args.difficulty,
              args.views, args.frames, args.seed)
@@ -492,17 +492,17 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def _check_synth_folder(out: Path, views: int) -> None:
+def _check_synth_folder(out: Path) -> None:
     """Refuse to write a scene over files that are not an earlier scene's (no scene.json
     there): a user's recording, say. An earlier scene is written over, as documented."""
+    from octojax.io.scene import scene_files
+
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; give a new or empty folder.")
     if not out.is_dir() or (out / "scene.json").is_file():
         return
-    names = ["config.toml", *(f"cam{v}{ext}" for v in range(views) for ext in (".avi", "")),
-             "calibration.toml", "calibration_dlt.csv", "truth.npz", "calibration_object",
-             "preview.png"]
-    clash = [n for n in names if (out / n).exists()]
+    clash = sorted((str(p.relative_to(out)) for p in scene_files(out)),
+                   key=lambda name: (name.startswith("cam"), name))  # the config first
     if clash:
         raise InputError(f"{out}: holds {', '.join(clash)}, not an earlier `octojax synth` "
                          "scene's (no scene.json); the scene would overwrite them. Give a new "

@@ -132,6 +132,13 @@ def write_scene(scene, outdir, *, video_format: str = "avi", preview: bool = Fal
 _CAMERA = re.compile(r"cam\d+")
 
 
+def scene_files(out: Path) -> set[Path]:
+    """Every file in ``out`` that :func:`write_scene` writes (or an earlier scene left)."""
+    fixed = ("config.toml", "calibration.toml", "truth.npz", "scene.json",
+             "calibration_object/points_world.csv")
+    return _scene_files(out) | {out / f for f in fixed if (out / f).exists()}
+
+
 def _scene_files(out: Path) -> set[Path]:
     """The files an ``octojax synth`` scene in ``out`` may hold per camera or option: camera
     videos (``cam<v>.avi`` or ``cam<v>/``), the calibration object's per-camera files, the DLT
