@@ -11,6 +11,9 @@ import numpy as np
 
 from octojax.errors import InputError
 
+#: the image files a folder of frames or calibration images may hold
+IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"})
+
 
 def expand_image_list(spec: str | Path | Sequence[str | Path]) -> list[Path]:
     """A glob pattern, a folder (all images in it, sorted) or an explicit list → paths.
@@ -20,8 +23,7 @@ def expand_image_list(spec: str | Path | Sequence[str | Path]) -> list[Path]:
     if isinstance(spec, (str, Path)):
         p = Path(spec)
         if p.is_dir():
-            paths = sorted(q for q in p.iterdir() if q.suffix.lower() in
-                           {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"})
+            paths = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
         elif any(ch in str(spec) for ch in "*?["):
             paths = [Path(q) for q in sorted(glob.glob(str(spec)))]
         else:

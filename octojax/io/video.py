@@ -17,9 +17,7 @@ import cv2
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.io.images import expand_image_list
-
-_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+from octojax.io.images import IMAGE_SUFFIXES, expand_image_list
 
 
 def frame_files(folder: Path) -> list[Path]:
@@ -46,7 +44,7 @@ def _refuse_tiff_stack(path: Path) -> None:
 
 def _refuse_image_file(path: Path) -> None:
     """FFmpeg opens a lone image as a 1-frame video at an invented 25 fps."""
-    if path.suffix.lower() in _IMAGE_SUFFIXES:
+    if path.suffix.lower() in IMAGE_SUFFIXES:
         if path.suffix.lower() in {".tif", ".tiff"}:
             _refuse_tiff_stack(path)
         raise InputError(
