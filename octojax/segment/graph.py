@@ -60,6 +60,11 @@ def voxel_graph(volume: Float[Array, "T H W"], alpha: float = 10.0) -> Graph:
     volume = jnp.asarray(volume)
     if volume.ndim != 3:
         raise InputError(f"`volume` must have shape (T, H, W); got {volume.shape}.")
+    if not jnp.issubdtype(volume.dtype, jnp.floating):  # the couplings take its dtype
+        raise InputError(f"`volume` must hold float intensities in [0, 1]; got dtype "
+                         f"{volume.dtype} (for 8-bit frames, give volume / 255).")
+    if volume.dtype.itemsize < 4:  # float16's range cannot hold the seeds' tie-break hash
+        volume = volume.astype(jnp.float32)
     return _voxel_graph(volume, alpha)
 
 

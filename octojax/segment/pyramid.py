@@ -63,11 +63,11 @@ class SWAParams:
     ``std_from`` on (§3.1's variance feature; 0: off — on the benchmark clips it did not
     help, README); sparsify : drop weak interpolation weights; drop : drop coarse couplings
     weaker than this share of the strongest at both their ends; min_shrink : stop when a
-    level keeps more than this share of the nodes; max_levels : at most this many levels
-    above the voxels; galerkin : how Pᵀ W P is summed — ``"scipy"`` (scipy's sparse
-    products on the host, threaded), ``"table"`` (a jitted hash table, any device) or
-    ``"auto"`` (scipy when the graph lives on a CPU: 2–3× faster there; the table
-    elsewhere), the same to rounding (:func:`~octojax.segment.coarsen.galerkin_sums`)."""
+    level keeps more than this share of the nodes (or all of them); max_levels : at most
+    this many levels above the voxels; galerkin : how Pᵀ W P is summed — ``"scipy"``
+    (scipy's sparse products on the host, threaded), ``"table"`` (a jitted hash table, any
+    device) or ``"auto"`` (scipy when the graph lives on a CPU: 2–3× faster there; the
+    table elsewhere), the same to rounding (:func:`~octojax.segment.coarsen.galerkin_sums`)."""
 
     alpha: float = 10.0
     beta: float = 0.2
@@ -82,7 +82,11 @@ class SWAParams:
 
     def __post_init__(self):
         def check(name, ok, valid):
-            if not ok(getattr(self, name)):
+            try:
+                good = bool(ok(getattr(self, name)))
+            except TypeError:  # e.g. a string for a number
+                good = False
+            if not good:
                 raise InputError(f"SWA `{name}` must be {valid}; got {getattr(self, name)!r}.")
 
         # alpha = 0 would make every finest coupling 1: the graph would not see the image
@@ -94,6 +98,7 @@ class SWAParams:
             check(name, lambda v: is_int(v) and v >= 1, "an integer ≥ 1")
         check("drop", lambda v: 0 <= v < 1, "in [0, 1)")
         check("min_shrink", lambda v: 0 < v <= 1, "in (0, 1]")
+        check("sparsify", lambda v: isinstance(v, bool | np.bool_), "True or False")
         if self.galerkin not in GALERKIN_METHODS:
             raise InputError(f"SWA `galerkin` must be one of {GALERKIN_METHODS}; got "
                              f"{self.galerkin!r}.")
@@ -137,6 +142,9 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
                   progress=None) -> Pyramid:
     """The SWA pyramid of a (T, H, W) volume of intensities in [0, 1]."""
     params = SWAParams() if params is None else params
+    if not isinstance(params, SWAParams):
+        raise InputError(f"build_pyramid's `params` must be SWAParams (the coarsening's); got "
+                         f"{type(params).__name__} (a SegmentationParams holds them as .swa).")
     volume = jnp.asarray(check_intensities(volume, "volume"))
     g = voxel_graph(volume, params.alpha)
     n = g.n_nodes
@@ -145,7 +153,7 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
         seeds = select_seeds(g, params.beta)
         nc, capacity = seed_counts(g, seeds)
         _release_freed_memory()
-        if nc <= 1 or nc > params.min_shrink * n:
+        if nc <= 1 or nc > params.min_shrink * n or nc >= n:  # nc = n: every node a seed
             break
         # P's row capacity in fine buckets (≤ 25 % padding; 12, not 16, at levels 2–3 of a
         # 20×480×640 video)
@@ -183,13 +191,13 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
 
 
 def check_intensities(volume, name: str) -> np.ndarray:
-    """``volume`` as a (T, H, W) float array of finite intensities in [0, 1], or an
-    InputError naming ``name``."""
+    """``volume`` as a (T, H, W) float array of finite intensities in [0, 1] (floats narrower
+    than 32 bits — float16, bfloat16 — as float32), or an InputError naming ``name``."""
     volume = np.asarray(volume)
     if volume.ndim != 3 or min(volume.shape) < 1:
         raise InputError(f"`{name}` must have shape (T, H, W) with T, H, W ≥ 1; got "
                          f"{volume.shape}.")
-    if not np.issubdtype(volume.dtype, np.floating):
+    if not jnp.issubdtype(volume.dtype, jnp.floating):  # numpy's misses ml_dtypes' bfloat16
         raise InputError(f"`{name}` must hold float intensities in [0, 1]; got dtype "
                          f"{volume.dtype} (for 8-bit frames, give {name} / 255).")
     lo, hi = float(np.min(volume)), float(np.max(volume))
@@ -200,7 +208,7 @@ def check_intensities(volume, name: str) -> np.ndarray:
         raise InputError(f"`{name}` must hold intensities in [0, 1]; its values span "
                          f"[{lo:.4g}, {hi:.4g}] (rescale, e.g. (v − min) / (max − min), or "
                          "clip).")
-    return volume
+    return volume.astype(np.float32) if volume.dtype.itemsize < 4 else volume
 
 
 def _release_freed_memory() -> None:
@@ -294,7 +302,22 @@ def _top_down(pyramid: Pyramid, level: int, sub, d1: float,
 def level_labels(pyramid: Pyramid, voxels=None, d1: float = SHARPEN):
     """Yield, for levels s = 1 … n, the hard labels (n_voxels,) int32 of ``voxels`` (flat
     indices into the (T, H, W) volume; default every voxel, in order): the strongest of each
-    voxel's top-down memberships ``P1 sharpen(P2 sharpen(… sharpen(Ps)))`` (§3.1)."""
+    voxel's top-down memberships ``P1 sharpen(P2 sharpen(… sharpen(Ps)))`` (§3.1). The
+    voxels are checked when it is called, before the first level."""
+    if voxels is not None:
+        voxels = np.asarray(voxels)
+        N = int(np.prod(pyramid.shape))
+        if voxels.dtype == bool or (voxels.size and not np.issubdtype(voxels.dtype,
+                                                                       np.integer)):
+            raise InputError(f"`voxels` must be flat indices into the {pyramid.shape} volume "
+                             f"(for a mask, np.flatnonzero(mask)); got dtype {voxels.dtype}.")
+        if voxels.size and (voxels.min() < 0 or voxels.max() >= N):
+            raise InputError(f"`voxels` holds indices outside the volume's {N} voxels "
+                             f"[0, {N}): [{voxels.min()}, {voxels.max()}].")
+    return _level_labels(pyramid, voxels, d1)
+
+
+def _level_labels(pyramid: Pyramid, voxels, d1: float):
     n = int(np.prod(pyramid.shape)) if voxels is None else np.asarray(voxels).size
     sub = None if voxels is None else _restricted(pyramid, voxels)
     threads = host_threads(n)
@@ -359,6 +382,12 @@ def segments(pyramid: Pyramid, level: int, lab: np.ndarray | None = None) -> Seg
         raise InputError(f"`lab` must have the pyramid's shape {(T, H, W)}; got {lab.shape}.")
     lv = pyramid.levels[level - 1]
     K = lv.n
+    if lab.dtype.kind == "f" and np.array_equal(lab, np.round(lab)):  # e.g. read from a file
+        lab = lab.astype(np.int64)
+    if lab.dtype.kind not in "iu" or (lab.size and (lab.min() < 0 or lab.max() >= K)):
+        raise InputError(f"`lab` must hold level {level}'s labels, integers in [0, {K}) "
+                         f"(labels(pyramid, {level})); got dtype {lab.dtype}"
+                         + (f", values in [{lab.min()}, {lab.max()}]." if lab.size else "."))
     # sums per segment of 1, x, y, x², y², I, I², and x·t, y·t, t, t² from them: one frame
     # at a time (memory one frame's, not the video's float64 copies), coordinates from the
     # volume's centre so the moments keep their precision
@@ -412,7 +441,13 @@ def clicked_segments(lab: np.ndarray, clicks) -> np.ndarray:
 
 def click_array(clicks) -> np.ndarray:
     """Clicks as a (K, 3) float array of (x, y, frame) rows, K ≥ 1, all finite."""
-    c = np.asarray(clicks, float)
+    try:
+        c = np.asarray(clicks, float)
+    except (TypeError, ValueError):  # not numbers
+        c = None
+    if c is None or c.ndim == 0:  # e.g. None, a string, a single number
+        raise InputError(f"`clicks` must be (x, y, frame) rows of numbers, shape (K, 3); got "
+                         f"{clicks!r}.")
     if c.size == 0:
         raise InputError("`clicks` is empty; click at least one point inside the arm.")
     if c.ndim > 2 or c.shape[-1] != 3:
@@ -448,6 +483,8 @@ def auto_level(pyramid: Pyramid, clicks, max_share: float = 0.5) -> int:
     T, H, W = pyramid.shape
     if pyramid.n_levels == 0:
         raise InputError("the pyramid has no levels above the voxels.")
+    if not 0 < max_share <= 1:
+        raise InputError(f"`max_share` is a share of the volume, in (0, 1]; got {max_share}.")
     clicks = clicked_voxels(pyramid.shape, clicks)
     voxels = (clicks[:, 2] * H + clicks[:, 1]) * W + clicks[:, 0]
     scores = []

@@ -50,6 +50,13 @@ class SegmentationParams:
             if not is_int(value) or value < 0:
                 raise InputError(f"segmentation {name} must be a whole number of frames ≥ 0; "
                                  f"got {value!r}.")
+        if not isinstance(self.swa, SWAParams):
+            raise InputError(f"segmentation `swa` must be SWAParams; got "
+                             f"{type(self.swa).__name__} (from a table: "
+                             "segmentation_params(table)).")
+        if self.window == 1:
+            raise InputError("segmentation window must be 0 (the whole video in one) or at "
+                             "least 2 frames (windows overlap by at least one frame); got 1.")
         # a window without clicks continues its neighbour's silhouette over shared frames
         if self.window and not 1 <= self.overlap < self.window:
             raise InputError(f"segmentation overlap must be in [1, window = {self.window}) "
@@ -58,7 +65,11 @@ class SegmentationParams:
 
 
 def _check_scale(scale) -> None:
-    if not 0 < scale <= 1:
+    try:
+        good = 0 < scale <= 1
+    except TypeError:  # e.g. a string
+        good = False
+    if not good:
         raise InputError(f"segmentation scale must be in (0, 1]; got {scale}.")
 
 
@@ -135,6 +146,10 @@ def segment_video(video, clicks, level: int | str = "auto",
     :func:`~octojax.segment.auto_level`) in the windows holding clicks; in the others, at the
     level whose segments best continue the neighbouring window's silhouette."""
     params = SegmentationParams() if params is None else params
+    if not isinstance(params, SegmentationParams):
+        raise InputError(f"segment_video's `params` must be SegmentationParams; got "
+                         f"{type(params).__name__} (SWAParams go in SegmentationParams(swa=…);"
+                         " from a table: segmentation_params(table)).")
     video = check_intensities(video, "video").astype(np.float32, copy=False)
     T, H, W = video.shape
     clicks = click_array(clicks).copy()
@@ -158,7 +173,7 @@ def segment_video(video, clicks, level: int | str = "auto",
         a, b = spans[k]
         pyr = build_pyramid(small[a:b], params.swa)
         if pyr.n_levels == 0:
-            raise InputError(f"frames {a}–{b} do not coarsen (too small or without "
+            raise InputError(f"frames {a}–{b - 1} do not coarsen (too small or without "
                              "structure); segment a larger video or lower the scale less.")
         inside = (clicks[:, 2] >= a) & (clicks[:, 2] < b)
         local = np.stack([clicks[inside, 0] * sx, clicks[inside, 1] * sy,
