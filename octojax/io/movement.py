@@ -25,7 +25,12 @@ import numpy as np
 
 from octojax.errors import InputError
 from octojax.io.nwb import node_names
-from octojax.io.results import check_output_files, points_unit, read_backbones
+from octojax.io.results import (
+    check_output_files,
+    points_unit,
+    read_backbones,
+    write_replacing,
+)
 
 _INSTALL = 'pip install "octojax[movement]"'
 
@@ -43,13 +48,23 @@ def require_modules():
 
 
 def _fps(arrays: dict, fps: float | None) -> float | None:
-    """The given fps, else the run config's, else 1 / median frame interval; None for T < 2."""
+    """The given fps, else the run config's, else the frame rate of the result's frames and
+    times (the median of Δframe / Δtime, so that missing frames do not count); None for T < 2.
+    An InputError when the fps is not a positive number."""
+    who = "`fps`"
     if fps is None:
-        fps = arrays["run"].get("config", {}).get("fps")
+        fps, who = arrays["run"].get("config", {}).get("fps"), "run.json's config fps"
     if fps is None and len(arrays["time"]) > 1:
-        dt = float(np.median(np.diff(arrays["time"])))
-        fps = round(1.0 / dt, 6) if dt > 0 else None
-    return None if fps is None else float(fps)
+        dt = np.diff(np.asarray(arrays["time"], np.float64))
+        df = np.diff(np.asarray(arrays["frame"], np.float64))
+        ok = (dt > 0) & (df > 0)
+        return round(float(np.median(df[ok] / dt[ok])), 6) if ok.any() else None
+    if fps is None:
+        return None
+    if (isinstance(fps, bool) or not isinstance(fps, int | float | np.integer | np.floating)
+            or not np.isfinite(fps) or fps <= 0):
+        raise InputError(f"{who} must be a positive number (frames per second); got {fps!r}.")
+    return float(fps)
 
 
 def _poses(load_poses, points, valid, arrays, nodes, individual, fps, unit):
@@ -121,8 +136,7 @@ def write_movement(source, path: str | Path | None = None, *,
         datasets["movement_views"] = files["`views_path`"], to_movement_views(
             source, individual=individual, fps=fps)
     for file, ds in datasets.values():
-        file.parent.mkdir(parents=True, exist_ok=True)
-        ds.to_netcdf(file)
+        write_replacing(file, ds.to_netcdf)
     return {key: file for key, (file, _) in datasets.items()}
 
 
@@ -133,7 +147,12 @@ def read_movement(path: str | Path):
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: netCDF file not found.")
-    ds = xr.load_dataset(path)
+    try:
+        ds = xr.load_dataset(path)
+    except (OSError, ValueError) as e:  # ValueError: no backend reads it
+        raise InputError(f"{path}: not a netCDF file xarray can read ({type(e).__name__}); "
+                         "give a file written by write_movement (octojax export --movement)."
+                         ) from None
     try:
         ValidPosesInputs.validate(ds)
     except (TypeError, ValueError) as e:

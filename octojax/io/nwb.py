@@ -36,7 +36,12 @@ from pathlib import Path
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.io.results import check_output_files, points_unit, read_backbones
+from octojax.io.results import (
+    check_output_files,
+    points_unit,
+    read_backbones,
+    write_replacing,
+)
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +50,10 @@ _PIXEL_FRAME = ("(0, 0) is the centre of the top-left pixel; x to the right (col
                 "(row), in pixels of the camera's image")
 _CONFIDENCE = "1 where octojax marked the point valid, 0 where invalid (position NaN)"
 _NWB_UNITS = {"mm": "millimeters", "cm": "centimeters", "m": "meters"}
+_SKELETON = "backbone"  # the Skeleton's and the MultiCameraPoseEstimation's name
+# what the MultiCameraPoseEstimation group holds beside the cameras' PoseEstimations (ndx-pose
+# 0.4): the 3D series (named by node), the link to the skeleton and these datasets
+_POSE_FIELDS = ("description", "scorer", "source_software")
 
 
 def require_modules():
@@ -65,6 +74,23 @@ def node_names(n: int) -> list[str]:
     """Names of the N backbone points, base → tip: "p000", "p001", …"""
     width = max(3, len(str(n - 1)))
     return [f"p{k:0{width}d}" for k in range(n)]
+
+
+def _check_camera_names(names: tuple[str, ...], nodes: list[str]) -> None:
+    """Camera names an NWB file can hold as the names of the cameras' PoseEstimations (beside
+    the 3D series in one group) and Devices; an InputError naming the first that cannot."""
+    taken = dict.fromkeys(nodes, "the 3D series of a backbone point")
+    taken |= dict.fromkeys(_POSE_FIELDS, "a dataset of ndx-pose's MultiCameraPoseEstimation")
+    taken[_SKELETON] = "the link to the skeleton"
+    rename = ("rename the camera (in the calibration and in the result's run.json "
+              "\"cameras\").")
+    for name in names:
+        if not name or "/" in name or ":" in name:
+            raise InputError(f"camera name {name!r} cannot be stored in an NWB file (names "
+                             f"must be non-empty, without '/' or ':'); {rename}")
+        if name in taken:
+            raise InputError(f"camera name {name!r} is taken in the NWB file by {taken[name]}; "
+                             f"{rename}")
 
 
 def _rig_of(arrays: dict, rig):
@@ -155,6 +181,8 @@ def write_nwb(
     names = arrays["names"]
     T, N = arrays["points3d"].shape[:2]
     V = len(names)
+    nodes = node_names(N)
+    _check_camera_names(names, nodes)
     rig = _rig_of(arrays, rig)
     cams = _camera_arrays(rig, names, arrays["named"])
     world_unit = points_unit(arrays, world_unit, rig)
@@ -186,10 +214,9 @@ def write_nwb(
         nwb.add_device(dev)
         devices.append(dev)
 
-    nodes = node_names(N)
     edge_dtype = np.uint8 if N <= 256 else np.uint16 if N <= 65536 else np.uint32
     edges = np.stack([np.arange(N - 1), np.arange(1, N)], axis=1).astype(edge_dtype)
-    skeleton = ndx_pose.Skeleton(name="backbone", nodes=nodes, edges=edges)
+    skeleton = ndx_pose.Skeleton(name=_SKELETON, nodes=nodes, edges=edges)
     time = np.asarray(arrays["time"], np.float64)
 
     def series(points, valid, unit, reference_frame, timestamps):
@@ -216,7 +243,7 @@ def write_nwb(
         device=devices[v], skeleton=skeleton, source_software="octojax",
         source_software_version=version) for v, name in enumerate(names)]
     multi = ndx_pose.MultiCameraPoseEstimation(
-        name="backbone", pose_estimation_series=series3d, pose_estimations=views,
+        name=_SKELETON, pose_estimation_series=series3d, pose_estimations=views,
         description=(f"3D backbone, {N} points base → tip resampled by arc length, "
                      f"triangulated from {V} calibrated views (octojax)"),
         skeleton=skeleton, source_software="octojax", source_software_version=version)
@@ -242,10 +269,11 @@ def write_nwb(
         name="video_frame", data=np.asarray(arrays["frame"], np.int64), unit="frames",
         timestamps=series3d[0], description="frame index in the video files"))
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with pynwb.NWBHDF5IO(str(path), "w") as io:
-        io.write(nwb)
-    return path
+    def write(file: Path) -> None:
+        with pynwb.NWBHDF5IO(str(file), "w") as io:
+            io.write(nwb)
+
+    return write_replacing(path, write)
 
 
 def read_nwb(path: str | Path) -> dict:
@@ -264,8 +292,18 @@ def read_nwb(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: NWB file not found.")
-    with pynwb.NWBHDF5IO(str(path), "r") as io:
-        nwb = io.read()
+    from hdmf.build.errors import ConstructError
+
+    try:
+        io = pynwb.NWBHDF5IO(str(path), "r")
+    except OSError as e:  # not HDF5
+        raise InputError(f"{path}: not an NWB file ({e}).") from None
+    with io:
+        try:
+            nwb = io.read()
+        except (TypeError, ValueError, ConstructError) as e:  # HDF5 but not (readable) NWB
+            raise InputError(f"{path}: not an NWB file pynwb can read "
+                             f"({type(e).__name__}: {str(e)[:200]}).") from None
         if "behavior" not in nwb.processing:
             raise InputError(f"{path}: no processing module 'behavior'; not an octojax export.")
         behavior = nwb.processing["behavior"]

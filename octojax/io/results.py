@@ -19,6 +19,7 @@ import csv
 import json
 import os
 import platform
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,21 @@ def check_output_files(paths: dict[str, str | Path | None]) -> dict[str, Path]:
             raise InputError(f"{same} and {option} name the same file {path}; give each its "
                              "own file.")
     return out
+
+
+def write_replacing(path: Path, write) -> Path:
+    """``write(file)`` into a temporary file beside ``path`` (parent folders created), then
+    moved over ``path``: an earlier file there stays whole until the new one is (a failed
+    write leaves it as it was) and may still be open elsewhere. Returns ``path``."""
+    target = Path(path).resolve()  # through a link, to the file it names
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.stem}.{uuid.uuid4().hex[:8]}.tmp{target.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return Path(path)
 
 
 def write_result(result, out_dir: str | Path, config: dict | None = None) -> dict[str, Path]:
@@ -236,6 +252,8 @@ def read_backbones(source) -> dict:
     names = tuple(f"cam{v}" for v in range(V)) if names is None else tuple(map(str, names))
     if len(names) != V:
         raise InputError(f"{len(names)} camera names for {V} views in the result.")
+    if len(set(names)) != V:
+        raise InputError(f"the result's camera names must be unique; got {', '.join(names)}.")
     out["names"], out["run"] = names, run or {}
     if units is not None and (not isinstance(units, str) or not units.strip()):
         raise InputError(f"the result's units must be a unit such as \"mm\"; got {units!r}.")
