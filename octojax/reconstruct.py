@@ -10,7 +10,7 @@ with three or more views, bridged matches are left out where two direct ones rem
 ``min_parallax``, is dropped); the 3D points are smoothed by a robust P-spline and
 resampled to ``n_points`` equally spaced in arc length, base → tip. Per point, the
 reprojection error is the RMS over views of the distance (pixels) from the point's projection
-to that view's 2D backbone.
+to that view's 2D backbone (over the views that were not outvoted: flag ``view_outvoted``).
 
 Pure JAX, ``vmap`` over frames, differentiable with respect to the cameras.
 """
@@ -47,6 +47,7 @@ FLAGS = {
     "ends_unmatched": 16,  # an end of the reference curve found no match: the curve is shorter
     "high_error": 32,  # some points reproject farther than ``max_error`` from a 2D backbone
     "narrow_rays": 64,  # some points' rays met at less than ``min_parallax``: not triangulated
+    "view_outvoted": 128,  # a view was left out of most points by the others (four or more)
 }
 INVALID = FLAGS["too_few_views"] | FLAGS["few_matches"]
 
@@ -110,7 +111,8 @@ class Backbone3D(eqx.Module):
     """3D backbones, base → tip (leading axes: frames).
 
     points : (..., N, 3) world units (NaN where the frame failed); valid : (..., N);
-    reprojection_error : (..., N) pixels (RMS over the views with a 2D backbone);
+    reprojection_error : (..., N) pixels (RMS over the views with a 2D backbone, less a view
+    outvoted by three or more others: flag ``view_outvoted``);
     flags : (...) bitmask of :data:`FLAGS`; length : (...) arc length; matched : (..., V) the
     share of reference points matched in each view; reference : (...) the reference view.
     """
@@ -203,6 +205,92 @@ def _triangulate_checked(P, x, keep, min_parallax):
     return jnp.where((front & wide)[:, None], X, jnp.nan), narrow
 
 
+def _shares(ok, v_ref):
+    """(V,) the share of the reference's valid points (``v_ref`` (N,)) triangulated with each
+    view (``ok`` (V, N))."""
+    return jnp.sum(ok & v_ref[None], axis=1) / jnp.maximum(v_ref.sum(), 1)
+
+
+def _support(P, X, curves, valid, has_view, tolerance):
+    """How many views support points X (N, 3): the sum over the views with a backbone of the
+    share of the N points (not NaN) projecting within ``tolerance`` pixels of it."""
+    e = _curve_distances(P, jnp.where(jnp.isfinite(X), X, 0.0), curves, valid)  # (V, N)
+    near = (e <= tolerance) & jnp.all(jnp.isfinite(X), -1)[None] & has_view[:, None]
+    return jnp.sum(jnp.mean(near, axis=1))
+
+
+def _from_reference(P, curves, valid, has_view, ref, match, params):
+    """The reference view's points (N) triangulated from their matches in every view (``match``:
+    :func:`~octojax.geometry.match_curves` from ``ref``, leading axis V). Returns the points
+    (N, 3), the views each is made from (V, N), where rays were too narrow (N,), the views
+    outvoted (V,) and whether any match was bridged."""
+    V = curves.shape[0]
+    is_ref = (jnp.arange(V) == ref)[:, None]
+    v_ref = valid[ref]
+    x = jnp.where(is_ref[..., None], curves[ref][None], match.points)  # (V, N, 2)
+    matched = jnp.where(is_ref, v_ref[None], match.valid)
+    indirect = match.bridged & ~is_ref
+    bridged = jnp.any(indirect & has_view[:, None])
+    X, ok, narrow = _triangulate_views(P, x, matched, indirect, curves, valid, has_view, params)
+    # A view left out of most points (a shifted or mistraced curve outvoted by three or more
+    # others) is left out of the frame: its points are triangulated again from the others,
+    # which alone judge the curve (the reprojection error). With fewer than three others, two
+    # against one is not settled by reprojection, and every view is kept.
+    judges = has_view & (_shares(ok, v_ref) >= 0.5)
+    judges = jnp.where(jnp.sum(judges) >= 3, judges, has_view)
+    outvoted = has_view & ~judges
+    if V > 3:  # static: three judges besides an outvoted view need four views
+        again = _triangulate_views(P, x, matched, indirect, curves, valid, judges, params)
+        X, ok, narrow = jax.tree.map(lambda a, b: jnp.where(jnp.any(outvoted), a, b), again,
+                                     (X, ok, narrow))
+    return X, ok, narrow, outvoted, bridged
+
+
+def _triangulate_views(P, x, matched, indirect, curves, valid, use, params):
+    """The reference points triangulated from the views in ``use`` (V,): x (V, N, 2) their
+    matches, ``matched`` (V, N) where a view matched, ``indirect`` (V, N) where it was bridged.
+    Returns points (N, 3) (NaN where not triangulated), the views each is made from (V, N),
+    and where its rays were too narrow (N,)."""
+    V = x.shape[0]
+    views = jnp.arange(V)
+    ok = matched & use[:, None]
+    # with three or more views, a point bridged in one view (its epipolar line runs along the
+    # arm there) is triangulated from the views that matched it directly, if two remain
+    direct = ok & ~indirect
+    ok = jnp.where((jnp.sum(direct, axis=0) >= 2)[None, :], direct, ok)
+    X, narrow = _triangulate_checked(P, jnp.swapaxes(x, 0, 1), ok, params.min_parallax)
+    if V > 2:
+        # One wrong match (a pair of views whose baseline runs along the arm) must not pull a
+        # point: unless it projects onto every view's backbone within max_view_error, try
+        # leaving each view out, and keep the version nearest to all backbones (any two views
+        # agree with their own match; the others arbitrate).
+        # A version without view i that is still triangulated from three or more views is
+        # scored over the views it keeps: one bad view (a shifted or mistraced curve) is then
+        # outvoted, not allowed to arbitrate against its own removal. From two views, any
+        # triangulation reprojects onto both exactly: the views left out stay the arbiters.
+        xs = jnp.swapaxes(x, 0, 1)
+
+        def worst(keep, judges):  # keep, judges (V, N) → points (N, 3), worst distance
+            Xk, nk = _triangulate_checked(P, xs, keep, params.min_parallax)
+            e = _curve_distances(P, jnp.where(jnp.isfinite(Xk), Xk, 0.0), curves, valid)
+            e = jnp.where(judges, e, 0.0)
+            bad = jnp.where(jnp.all(jnp.isfinite(Xk), -1), jnp.max(e, 0), jnp.inf)
+            return Xk, bad, nk
+
+        left_out = views[:, None] != views[None, :]  # (V, V): row i, all views but i
+        sets = jnp.concatenate([ok[None], ok[None] & left_out[:, :, None]])
+        sets = jnp.where((jnp.sum(sets, axis=1) >= 2)[:, None, :], sets, ok[None])
+        kept = jnp.concatenate([jnp.ones((1, V), bool), left_out]) & use[None]
+        judges = jnp.where((jnp.sum(sets, axis=1) >= 3)[:, None, :], kept[:, :, None],
+                           use[None, :, None])  # (V + 1, V, N)
+        Xs, bad, narrows = jax.vmap(worst)(sets, judges)  # (V + 1, N, 3), (V + 1, N) × 2
+        pick = jnp.where(bad[0] <= params.max_view_error, 0, jnp.argmin(bad, axis=0))
+        X = jnp.take_along_axis(Xs, pick[None, :, None], axis=0)[0]
+        ok = jnp.take_along_axis(sets, pick[None, None, :], axis=0)[0]
+        narrow = jnp.take_along_axis(narrows, pick[None, :], axis=0)[0]
+    return X, ok, narrow
+
+
 def _smooth_resample(X, ok, params: ReconstructionParams):
     """Robust P-spline through the valid 3D points (n, 3), resampled to ``n_points``."""
     u, span, Xz, w = _arc_parameter(X, ok)
@@ -268,64 +356,44 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
 
     if V == 2:  # the view with more valid points is the reference
         ref = jnp.argmax(counts)
-        match = matches_from(ref)
+        X, ok, narrow, outvoted, bridged = _from_reference(P, curves, valid, has_view, ref,
+                                                           matches_from(ref), params)
     else:
-        # the reference is the view whose curve the others match best (fewest bridged points):
+        # the reference is the view whose curve the others match best (most direct matches):
         # a view paired only with cameras whose baseline runs along the arm is a poor one
         every = jax.vmap(matches_from)(views)  # leading axis: the reference
         direct = jnp.sum((every.valid & ~every.bridged & has_view[None, :, None])
                          & (views[:, None, None] != views[None, :, None]), axis=(1, 2))
         score = jnp.where(has_view, direct + 1e-3 * counts, -1.0)
-        ref = jnp.argmax(score)
-        match = jax.tree.map(lambda a: a[ref], every)
-    c_ref, v_ref = curves[ref], valid[ref]
-    is_ref = (views == ref)[:, None]
-    x = jnp.where(is_ref[..., None], c_ref[None], match.points)  # (V, N, 2)
-    ok = jnp.where(is_ref, v_ref[None], match.valid) & has_view[:, None]
-    bridged = jnp.any(match.bridged & ~is_ref & has_view[:, None])
-    # with three or more views, a point bridged in one view (its epipolar line runs along the
-    # arm there) is triangulated from the views that matched it directly, if two remain
-    direct = ok & ~(match.bridged & ~is_ref)
-    ok = jnp.where((jnp.sum(direct, axis=0) >= 2)[None, :], direct, ok)
-    X, narrow = _triangulate_checked(P, jnp.swapaxes(x, 0, 1), ok, params.min_parallax)
-    if V > 2:
-        # One wrong match (a pair of views whose baseline runs along the arm) must not pull a
-        # point: unless it projects onto every view's backbone within max_view_error, try
-        # leaving each view out, and keep the version nearest to all backbones (any two views
-        # agree with their own match; the others arbitrate).
-        # A version without view i that is still triangulated from three or more views is
-        # scored over the views it keeps: one bad view (a shifted or mistraced curve) is then
-        # outvoted, not allowed to arbitrate against its own removal. From two views, any
-        # triangulation reprojects onto both exactly: the views left out stay the arbiters.
-        xs = jnp.swapaxes(x, 0, 1)
-
-        def worst(keep, judges):  # keep, judges (V, N) → points (N, 3), worst distance
-            Xk, nk = _triangulate_checked(P, xs, keep, params.min_parallax)
-            e = _curve_distances(P, jnp.where(jnp.isfinite(Xk), Xk, 0.0), curves, valid)
-            e = jnp.where(judges, e, 0.0)
-            bad = jnp.where(jnp.all(jnp.isfinite(Xk), -1), jnp.max(e, 0), jnp.inf)
-            return Xk, bad, nk
-
-        left_out = views[:, None] != views[None, :]  # (V, V): row i, all views but i
-        sets = jnp.concatenate([ok[None], ok[None] & left_out[:, :, None]])
-        sets = jnp.where((jnp.sum(sets, axis=1) >= 2)[:, None, :], sets, ok[None])
-        kept = jnp.concatenate([jnp.ones((1, V), bool), left_out]) & has_view[None]
-        judges = jnp.where((jnp.sum(sets, axis=1) >= 3)[:, None, :], kept[:, :, None],
-                           has_view[None, :, None])  # (V + 1, V, N)
-        Xs, bad, narrows = jax.vmap(worst)(sets, judges)  # (V + 1, N, 3), (V + 1, N) × 2
-        pick = jnp.where(bad[0] <= params.max_view_error, 0, jnp.argmin(bad, axis=0))
-        X = jnp.take_along_axis(Xs, pick[None, :, None], axis=0)[0]
-        ok = jnp.take_along_axis(sets, pick[None, None, :], axis=0)[0]
-        narrow = jnp.take_along_axis(narrows, pick[None, :], axis=0)[0]
+        if V > 3:  # static
+            # ... among the references whose points the views support about as well as the
+            # best one's (within a quarter of one view's points projecting within
+            # max_view_error of its backbone): a shifted reference's epipolar lines match
+            # wrong points in every other view, whose points then agree with few backbones.
+            # (With three views, two against one is not settled by reprojection: on rendered
+            # recordings this choice made the 95th percentile worse.)
+            tried = jax.vmap(lambda r, m: _from_reference(P, curves, valid, has_view, r, m,
+                                                          params))(views, every)
+            support = jax.vmap(lambda X: _support(P, X, curves, valid, has_view,
+                                                  params.max_view_error))(tried[0])
+            best = jnp.max(jnp.where(has_view, support, 0.0))
+            ref = jnp.argmax(jnp.where(support >= best - 0.25, score, -1.0))
+            X, ok, narrow, outvoted, bridged = jax.tree.map(lambda a: a[ref], tried)
+        else:
+            ref = jnp.argmax(score)
+            X, ok, narrow, outvoted, bridged = _from_reference(
+                P, curves, valid, has_view, ref, jax.tree.map(lambda a: a[ref], every), params)
+    v_ref = valid[ref]
     X_ok = jnp.all(jnp.isfinite(X), axis=-1)
 
     n_views = jnp.sum(has_view)
+    judges = has_view & ~outvoted
     enough = X_ok.sum() >= params.min_matched * jnp.maximum(v_ref.sum(), 1)
     frame_ok = (n_views >= 2) & enough & (X_ok.sum() >= 4)
     points = _smooth_resample(X, X_ok, params)
 
     dist = _curve_distances(P, points, curves, valid)  # (V, n_points)
-    w = has_view.astype(points.dtype)[:, None]
+    w = judges.astype(points.dtype)[:, None]
     err = jnp.sqrt(jnp.sum(w * dist**2, axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1.0))
     point_ok = frame_ok & (err <= params.max_error)
 
@@ -339,16 +407,16 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
         | jnp.where(frame_ok & ends_missing, FLAGS["ends_unmatched"], 0)
         | jnp.where(frame_ok & jnp.any(err > params.max_error), FLAGS["high_error"], 0)
         | jnp.where(jnp.any(narrow & v_ref), FLAGS["narrow_rays"], 0)
+        | jnp.where(frame_ok & jnp.any(outvoted), FLAGS["view_outvoted"], 0)
     ).astype(jnp.int32)
     seg = jnp.sqrt(jnp.sum(jnp.diff(points, axis=0) ** 2, axis=-1) + 1e-24)
-    matched = jnp.sum(ok & v_ref[None], axis=1) / jnp.maximum(v_ref.sum(), 1)
     return Backbone3D(
         points=jnp.where(frame_ok, points, jnp.nan),
         valid=point_ok,
         reprojection_error=jnp.where(frame_ok, err, jnp.nan),
         flags=flags,
         length=jnp.where(frame_ok, jnp.sum(seg), jnp.nan),
-        matched=matched,
+        matched=_shares(ok, v_ref),
         reference=ref.astype(jnp.int32),
     )
 

@@ -7,7 +7,7 @@ import pytest
 from test_reconstruct import _relative_errors, _setup
 
 from octojax.geometry import depth, fundamental_from_projections, match_curves, project
-from octojax.reconstruct import FLAGS, reconstruct
+from octojax.reconstruct import FLAGS, describe_flags, reconstruct
 
 
 def test_matches_across_a_gap_of_the_other_curve_stay_on_it():
@@ -115,26 +115,38 @@ def _shifted_view_errors(preset, bad, seed=0, shift=25.0):
     if bad is not None:
         x[bad] += shift * np.array([1.0, 0.6]) / np.hypot(1.0, 0.6)
     result = reconstruct(rig, x, np.ones(x.shape[:-1], bool))
-    return _relative_errors(result, m.backbone), np.asarray(result.valid)
+    return _relative_errors(result, m.backbone), np.asarray(result.valid), result
 
 
-@pytest.mark.parametrize("preset, bad", [("reach", 2), ("curl", 3)])
+@pytest.mark.parametrize("preset, bad", [("reach", 2), ("curl", 3), ("reach", 0), ("swing", 1)])
 def test_one_shifted_view_of_four_is_outvoted(preset, bad):
     """A point that misses a backbone is triangulated again without each view in turn; a
     version still triangulated from three views is scored over those three, so the one bad
-    view is outvoted instead of judging its own removal. Before, the median point was
-    1.3–2.7 % of the arm off and valid points up to 2.5–6.5 % (view 2 of reach, view 3 of
-    curl, seed 0); now < 0.01 % and < 1.3 %. (Where another view's epipolar line runs along
-    the arm, only two good views remain: two against one, as with three views, is not
-    settled by reprojection, and some points stay off.)"""
-    err, valid = _shifted_view_errors(preset, bad)
-    assert np.median(err) < 0.1, np.median(err)
-    assert np.mean(err > 1.0) < 0.15, np.mean(err > 1.0)
-    assert valid.any() and err[valid].max() < 1.5, err[valid].max()
+    view is outvoted instead of judging its own removal. A view left out of most points is
+    then left out of the frame (triangulated again from the other three, which alone judge
+    the reprojection error; flag ``view_outvoted``, ``matched`` names the view), and a view
+    that another reference outvotes is not made the reference (a shifted reference matches
+    wrong points in every other view). Before (seed 0): the median point 0.002 / 0.002 /
+    0.15 / 0.45 % of the arm off, 3–46 % of the points more than 1 % off, 18–56 % of them
+    valid (the 25 px offset counted in every point's RMS, 12.5 px over four views), the
+    worst valid point 0.05 / 0.86 / 5.3 / 7.2 % off; the last two with the shifted view as
+    the reference in some frames."""
+    err, valid, result = _shifted_view_errors(preset, bad)
+    flags, matched = np.asarray(result.flags), np.asarray(result.matched)
+    assert np.median(err) < 0.05, np.median(err)
+    assert np.mean(err > 1.0) < 0.02, np.mean(err > 1.0)
+    assert valid.mean() > 0.9 and err[valid].max() < 1.5, (valid.mean(), err[valid].max())
+    assert np.all(np.asarray(result.reference) != bad), result.reference
+    # (where the arm runs along the shift, most of the shifted curve overlaps the true one, and
+    # the view is outvoted at its ends only: reach's view 0 in frames 2 and 3)
+    out = (flags & FLAGS["view_outvoted"]) != 0
+    assert out.sum() >= 2, [describe_flags(f) for f in flags]
+    assert np.all(matched[out, bad] < 0.5) and np.all(np.delete(matched, bad, 1) > 0.7), matched
 
 
 def test_four_clean_views_stay_accurate():
     """The leave-one-out scoring leaves clean views alone (the same shapes as above)."""
     for preset in ("reach", "swing"):
-        err, valid = _shifted_view_errors(preset, None)
+        err, valid, result = _shifted_view_errors(preset, None)
         assert valid.all() and err.max() < 0.6, (preset, err.max())
+        assert not np.any(np.asarray(result.flags) & FLAGS["view_outvoted"]), preset
