@@ -47,3 +47,23 @@ def read_gray_images(spec: str | Path | Sequence[str | Path]) -> list[np.ndarray
             raise InputError(f"{path}: not a readable image (OpenCV could not decode it).")
         out.append(img)
     return out
+
+
+def read_image(path: str | Path, *, gray: bool = False) -> np.ndarray:
+    """One image file at its own bit depth, turned upright by its EXIF orientation tag.
+
+    The orientation rule is OpenCV's default (what ``cv2.imread`` without flags, image viewers
+    and most tools show; phone cameras store portrait pictures sideways and tag them): video
+    frames in a folder of images, masks and calibration images (:func:`read_gray_images`) all
+    follow it, so that the frames, masks and calibration of one camera agree. Alpha is dropped.
+
+    Returns
+    -------
+    (H, W) or (H, W, 3) BGR array
+        uint8, uint16 or float32 as stored; ``gray=True``: always (H, W).
+    """
+    colour = cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_ANYCOLOR
+    img = cv2.imread(str(path), colour | cv2.IMREAD_ANYDEPTH)  # not IMREAD_UNCHANGED: no EXIF
+    if img is None:
+        raise InputError(f"{path}: not a readable image (OpenCV could not decode it).")
+    return img

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from octojax.errors import InputError
 from octojax.io.arrays import read_npz
+from octojax.io.images import read_image
 from octojax.io.video import frame_files
 
 
@@ -16,7 +16,8 @@ def read_masks(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
     """One view's silhouettes → (T, H, W) bool.
 
     ``path``: a folder of images (one per frame from the video's first, sorted by name with
-    numbers by value, as video frames are; nonzero = inside, all of one size), or an ``.npz``
+    numbers by value and turned upright by their EXIF orientation, as video frames are;
+    nonzero = inside, all of one size), or an ``.npz``
     holding ``masks`` (T, H, W) (or a single array; bool, integer, or floats that are all 0
     or 1) and optionally ``frame`` (T,), the video frame of each mask (as ``octojax
     segment`` writes them; without it, mask k is video frame k). ``frames``: [start, stop) of
@@ -34,9 +35,7 @@ def read_masks(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
             files = files[frames[0]:frames[1]]
         out = []
         for f in files:
-            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH)  # 16-bit
-            if img is None:
-                raise InputError(f"{f}: not a readable mask image.")
+            img = read_image(f, gray=True)  # 16-bit kept; EXIF orientation as the frames'
             if out and img.shape != out[0].shape:
                 raise InputError(f"{f} is {img.shape[1]}×{img.shape[0]} but {files[0].name} "
                                  f"{out[0].shape[1]}×{out[0].shape[0]}; give masks of one "

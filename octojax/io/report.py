@@ -86,6 +86,23 @@ def _backgrounds(run: dict, res: dict, wanted: list[int], notes: list[str]) -> l
     return [view(v) for v in range(V)]
 
 
+def _plain_text(name: str) -> str:
+    """A camera name for matplotlib text: its ``$`` escaped, since two of them start maths
+    text (``a$^$`` raised, ``$x$`` drew an italic x)."""
+    return name.replace("$", r"\$")
+
+
+def _drawable(points: np.ndarray, H: int, W: int) -> np.ndarray:
+    """2D points (N, 2) px with those far outside the (H, W) image (more than its size
+    beyond an edge, e.g. a wild 1e12 px) set to NaN, which the overlay does not draw:
+    OpenCV's drawing takes int32 coordinates and raised on them. Nearer points are kept, so
+    lines to just outside the image are drawn as far as the edge."""
+    p = np.array(points, dtype=float)
+    near = (np.abs(p[:, 0] - W / 2) <= 1.5 * W) & (np.abs(p[:, 1] - H / 2) <= 1.5 * H)
+    p[~near] = np.nan
+    return p
+
+
 #: what :func:`write_report` writes into a result folder (globs)
 REPORT_FILES = ("report.html", "overlay_*.mp4", "backbone3d.png", "backbone3d_turn.gif",
                 "kinematics.npz", "kinematics.png", "quality.png")
@@ -333,7 +350,8 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
 
     def overlay(v: int, t: int) -> np.ndarray:
         return viz.overlay_frame(next(backgrounds[v]), res["masks"][v, t],
-                                 res["points2d"][v, t], res["valid2d"][v, t],
+                                 _drawable(res["points2d"][v, t], *res["masks"].shape[2:]),
+                                 res["valid2d"][v, t],
                                  f"{names[v]}  frame {res['frame'][t]}",
                                  "; ".join(view_reasons[v][t]))
 
@@ -376,7 +394,8 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
     files["kinematics_png"] = out / "kinematics.png"
     files["kinematics_png"].write_bytes(kin_png)
     quality_png = viz.figure_png(viz.quality_figure(res["time"], res["reprojection_error"],
-                                                    res["valid3d"], res["valid2d"], names))
+                                                    res["valid3d"], res["valid2d"],
+                                                    tuple(map(_plain_text, names))))
     files["quality_png"] = out / "quality.png"
     files["quality_png"].write_bytes(quality_png)
 

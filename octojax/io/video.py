@@ -7,6 +7,7 @@ decode, or a folder of images sorted by name (numbers by value: ``img2`` before 
 
 from __future__ import annotations
 
+import itertools
 import math
 import numbers
 import re
@@ -17,7 +18,7 @@ import cv2
 import numpy as np
 
 from octojax.errors import InputError
-from octojax.io.images import IMAGE_SUFFIXES, expand_image_list
+from octojax.io.images import IMAGE_SUFFIXES, expand_image_list, read_image
 
 
 def frame_files(folder: Path) -> list[Path]:
@@ -129,7 +130,9 @@ def colour_video_writer(path: str | Path, fps: float):
     """``with colour_video_writer(path, fps) as write: write(frame)`` — colour frames
     (H, W, 3) BGR uint8, one at a time, into an ``.mp4`` (MPEG-4 Part 2, the codec OpenCV's
     wheels carry; VLC, mpv, QuickTime and Windows players read it). For pictures (overlays),
-    not data: it is lossy. The size is the first frame's."""
+    not data: it is lossy. The size is the first frame's, made even (the codec's 4:2:0
+    colour needs even sizes, and OpenCV would crop the last row or column): an odd-sized
+    frame is padded by repeating its last row or column, so every pixel is kept."""
     path = Path(path)
     if path.suffix.lower() != ".mp4":
         raise InputError(f"{path}: colour videos are written as .mp4; use a .mp4 suffix.")
@@ -146,7 +149,7 @@ def colour_video_writer(path: str | Path, fps: float):
             path.parent.mkdir(parents=True, exist_ok=True)
             h, w = frame.shape[:2]
             state["writer"] = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"),
-                                              float(fps), (w, h))
+                                              float(fps), (w + w % 2, h + h % 2))
             state["size"] = (h, w)
             if not state["writer"].isOpened():
                 raise InputError(f"{path}: OpenCV could not open an MPEG-4 video writer; check "
@@ -154,6 +157,9 @@ def colour_video_writer(path: str | Path, fps: float):
         if frame.shape[:2] != state["size"]:
             raise InputError(f"{path}: frame of {frame.shape[:2]} in a video of "
                              f"{state['size']}.")
+        h, w = state["size"]
+        if h % 2 or w % 2:
+            frame = np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
         state["writer"].write(np.ascontiguousarray(frame))
 
     try:
@@ -246,7 +252,8 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
     path : str or Path
         A video file OpenCV can decode, or a folder of images (png/jpg/jpeg/bmp/tif/tiff,
         one per frame, sorted by name with numbers by value). Colour frames are converted
-        to gray.
+        to gray; images are turned upright by their EXIF orientation, as masks are
+        (:func:`octojax.io.images.read_image`).
     frames : (start, stop), optional
         Half-open frame range to read; default all frames.
 
@@ -261,10 +268,7 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
         start, stop = _check_range(frames, len(paths), str(path))
         out = []
         for p in paths[start:stop]:
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise InputError(f"{p}: not a readable image (OpenCV could not decode it).")
-            gray = _to_gray_float(img, str(p))
+            gray = _read_frame_image(p)
             if out and gray.shape != out[0].shape:
                 raise InputError(
                     f"{p}: image is {gray.shape[1]}x{gray.shape[0]} but {paths[start]} is "
@@ -284,25 +288,10 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
                 f"{path}: the video does not report its frame count, so frames={frames!r} "
                 "cannot be checked; read all frames and slice instead."
             )
-        # all frames: read to the end, not to the reported count, which some containers
-        # give too low (an OpenDML .avi over 1 GB counts its first part only)
-        start, stop = _check_range(frames, n, str(path)) if frames is not None else (0, None)
-        for i in range(start):
-            if not cap.grab():
-                raise InputError(f"{path}: frame {i} could not be decoded.")
-        out = []
-        i = start
-        while stop is None or i < stop:
-            ok, img = cap.read()
-            if not ok:
-                if stop is None and i >= n:
-                    break
-                raise InputError(
-                    f"{path}: frame {i} could not be decoded (the file reports {n} frames); "
-                    "the video may be truncated or damaged."
-                )
-            out.append(_to_gray_float(img, f"{path}, frame {i}"))
-            i += 1
+        if frames is None:  # to the end, not to the reported count (see _decode)
+            out = list(_decode(cap, path, itertools.count(), n, to_end=True))
+        else:
+            out = list(_decode(cap, path, range(*_check_range(frames, n, str(path))), n))
     finally:
         cap.release()
     if not out:
@@ -320,30 +309,45 @@ def iter_frames(path: str | Path, frames: list[int]):
         for f in frames:
             if not 0 <= f < len(files):
                 raise InputError(f"{path}: holds {len(files)} images; no frame {f}.")
-            img = cv2.imread(str(files[f]), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise InputError(f"{files[f]}: not a readable image (OpenCV could not decode "
-                                 "it).")
-            yield _to_gray_float(img, str(files[f]))
+            yield _read_frame_image(files[f])
         return
     if not path.is_file():
         raise InputError(f"{path}: file or folder not found.")
     _refuse_image_file(path)
     cap = _open_capture(path)
     try:
-        at = 0
-        for f in frames:
-            while at < f:
-                if not cap.grab():
-                    raise InputError(f"{path}: frame {at} could not be decoded.")
-                at += 1
-            ok, img = cap.read()
-            if not ok:
-                raise InputError(f"{path}: frame {f} could not be decoded.")
-            at += 1
-            yield _to_gray_float(img, f"{path}, frame {f}")
+        yield from _decode(cap, path, frames, int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
     finally:
         cap.release()
+
+
+def _read_frame_image(path: Path) -> np.ndarray:
+    """One image of a frame folder → (H, W) float32 (EXIF orientation applied, as to masks)."""
+    return _to_gray_float(read_image(path), str(path))
+
+
+def _decode(cap: cv2.VideoCapture, path: Path, frames, n: int, to_end: bool = False):
+    """The frames (H, W) float32 at the increasing indices ``frames`` of an open video whose
+    file reports ``n`` frames; the frames between are grabbed, not decoded. ``to_end``:
+    ``frames`` is unbounded and the first frame at or past ``n`` that does not decode ends
+    it (read to the end, not to the reported count, which some containers give too low: an
+    OpenDML .avi over 1 GB counts its first part only)."""
+    at = 0
+    for f in frames:
+        while at < f:
+            if not cap.grab():
+                raise InputError(f"{path}: frame {at} could not be decoded.")
+            at += 1
+        ok, img = cap.read()
+        if not ok:
+            if to_end and f >= n:
+                return
+            raise InputError(
+                f"{path}: frame {f} could not be decoded (the file reports {n} frames); "
+                "the video may be truncated or damaged."
+            )
+        at += 1
+        yield _to_gray_float(img, f"{path}, frame {f}")
 
 
 def _open_capture(path: Path) -> cv2.VideoCapture:
@@ -376,9 +380,7 @@ def video_info(path: str | Path) -> tuple[int, int, int, float | None]:
     path = Path(path)
     if path.is_dir():
         paths = frame_files(path)
-        img = cv2.imread(str(paths[0]), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise InputError(f"{paths[0]}: not a readable image (OpenCV could not decode it).")
+        img = read_image(paths[0])  # the size as read_video reads it (EXIF orientation)
         return len(paths), int(img.shape[1]), int(img.shape[0]), None
     if not path.is_file():
         raise InputError(f"{path}: file or folder not found.")
