@@ -108,14 +108,20 @@ def overlay_frame(image: np.ndarray, mask: np.ndarray | None, points: np.ndarray
     tip (red), and flagged points (invalid ones) as red crosses.
 
     image (H, W) in [0, 1]; mask (H, W) bool or None; points (N, 2) px; valid (N,) bool;
-    ``flagged``: the frame's reasons, printed in red when not empty. Returns (H, W, 3) BGR uint8.
+    ``flagged``: the frame's reasons, printed in red when not empty; points farther than the
+    image's size outside it are not drawn. Returns (H, W, 3) BGR uint8.
     """
     out = _to_bgr(image)
     if mask is not None and np.any(mask):
         contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_EXTERNAL,
                                        cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, contours, -1, (80, 220, 80), 1, cv2.LINE_AA)
-    points = np.asarray(points, float)
+    # points more than the image's size beyond an edge (a wild 1e12 px) are not drawn: OpenCV
+    # draws in int32; nearer ones are, so that lines run to the edge
+    points = np.array(points, float)
+    H, W = out.shape[:2]
+    far = (np.abs(points[:, 0] - W / 2) > 1.5 * W) | (np.abs(points[:, 1] - H / 2) > 1.5 * H)
+    points[far] = np.nan
     valid = np.asarray(valid, bool) & np.all(np.isfinite(points), axis=-1)
     if valid.sum() >= 2:
         out = draw_backbone(out, points[valid])

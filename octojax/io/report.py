@@ -92,17 +92,6 @@ def _plain_text(name: str) -> str:
     return name.replace("$", r"\$")
 
 
-def _drawable(points: np.ndarray, H: int, W: int) -> np.ndarray:
-    """2D points (N, 2) px with those far outside the (H, W) image (more than its size
-    beyond an edge, e.g. a wild 1e12 px) set to NaN, which the overlay does not draw:
-    OpenCV's drawing takes int32 coordinates and raised on them. Nearer points are kept, so
-    lines to just outside the image are drawn as far as the edge."""
-    p = np.array(points, dtype=float)
-    near = (np.abs(p[:, 0] - W / 2) <= 1.5 * W) & (np.abs(p[:, 1] - H / 2) <= 1.5 * H)
-    p[~near] = np.nan
-    return p
-
-
 #: what :func:`write_report` writes into a result folder (globs)
 REPORT_FILES = ("report.html", "overlay_*.mp4", "backbone3d.png", "backbone3d_turn.gif",
                 "kinematics.npz", "kinematics.png", "quality.png")
@@ -350,8 +339,7 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
 
     def overlay(v: int, t: int) -> np.ndarray:
         return viz.overlay_frame(next(backgrounds[v]), res["masks"][v, t],
-                                 _drawable(res["points2d"][v, t], *res["masks"].shape[2:]),
-                                 res["valid2d"][v, t],
+                                 res["points2d"][v, t], res["valid2d"][v, t],
                                  f"{names[v]}  frame {res['frame'][t]}",
                                  "; ".join(view_reasons[v][t]))
 
