@@ -40,7 +40,7 @@ from octojax.skeleton.curve import evaluate_spline, fit_smoothing_spline, resamp
 
 #: Per-frame flag bits of :class:`Backbone3D`.
 FLAGS = {
-    "view_missing": 1,  # some view has no 2D backbone in this frame (fewer views used)
+    "view_missing": 1,  # some view has no 2D backbone (or one < MIN_EXTENT px): fewer views
     "too_few_views": 2,  # fewer than two views have a 2D backbone: no curve
     "few_matches": 4,  # less than ``min_matched`` of the reference points triangulated: no curve
     "bridged": 8,  # some matches were interpolated (tangent epipolar lines, missed crossings)
@@ -50,6 +50,8 @@ FLAGS = {
     "view_outvoted": 128,  # a view was left out of most points by the others (four or more)
 }
 INVALID = FLAGS["too_few_views"] | FLAGS["few_matches"]
+#: pixels; a view's 2D backbone whose valid points span less (in x and in y) is left out
+MIN_EXTENT = 2.0
 
 
 class ReconstructionParams(eqx.Module):
@@ -342,7 +344,12 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
                          "costs n_basis³ per frame); use n_basis ≤ the curves' points.")
     curves = jax.vmap(lambda c, ok: _smooth_2d(c, ok, params))(curves, valid)
     counts = jnp.sum(valid, axis=1)
-    has_view = counts >= 2
+    # a view's curve counts when it has two valid points at least MIN_EXTENT px apart (a curve
+    # piled onto one point, e.g. from a tracker that lost the arm, is no backbone)
+    lo = jnp.min(jnp.where(valid[..., None], curves, jnp.inf), axis=1)
+    hi = jnp.max(jnp.where(valid[..., None], curves, -jnp.inf), axis=1)
+    extent = jnp.max(jnp.where(counts[:, None] > 0, hi - lo, 0.0), axis=-1)  # (V,) px
+    has_view = (counts >= 2) & (extent >= MIN_EXTENT)
     views = jnp.arange(V)
 
     def matches_from(ref):

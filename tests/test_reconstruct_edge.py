@@ -150,3 +150,23 @@ def test_four_clean_views_stay_accurate():
         err, valid, result = _shifted_view_errors(preset, None)
         assert valid.all() and err.max() < 0.6, (preset, err.max())
         assert not np.any(np.asarray(result.flags) & FLAGS["view_outvoted"]), preset
+
+
+def test_a_curve_piled_onto_one_point_is_no_view():
+    """A view whose 2D backbone is one point repeated (a tracker that lost the arm) is left
+    out as missing; with two views the frame fails (``too_few_views``). Before, a frame of one
+    repeated point per view came out valid: a "curve" 0.0003 mm long, every point valid."""
+    m, rig, x = _setup("reach", views=3, frames=3, seed=0)
+    x = x.copy()
+    x[:, 1] = x[:, 1, 50:51] + 0.4 * np.arange(100)[:, None] / 100  # 0.4 px in all
+    x[2, 2] = x[2, 2, 50]  # frame 2: view 2 only
+    valid = np.ones(x.shape[:-1], bool)
+    out = reconstruct(rig, x, valid)
+    flags = np.asarray(out.flags)
+    assert not flags[0] & FLAGS["view_missing"], describe_flags(flags[0])
+    assert flags[1] & FLAGS["too_few_views"] and not np.asarray(out.valid[1]).any()
+    assert flags[2] & FLAGS["view_missing"] and not flags[2] & FLAGS["too_few_views"]
+    err = _relative_errors(out, m.backbone)
+    assert np.median(err[2]) < 0.5, np.median(err[2])
+    two = reconstruct(type(rig).from_cameras([rig[0], rig[1]]), x[:2], valid[:2])
+    assert np.asarray(two.flags)[1] & FLAGS["too_few_views"]
