@@ -392,6 +392,9 @@ def cmd_refine(args) -> int:
     if fit.after["frames"] < fit.before["frames"]:
         log.warning("the refined cameras reconstruct %d frames, the initial %d: the residuals "
                     "after are over fewer frames", fit.after["frames"], fit.before["frames"])
+    if args.length is not None and not np.isfinite(fit.scale):
+        log.warning("the refined cameras reconstruct no frame, so --length could not set the "
+                    "scale: the calibration written keeps the fit's (camera 0 to 1)")
     if not bool(fit.result == optx.RESULTS.successful):
         log.warning("the refinement did not converge (%s); the cameras written are its last "
                     "step's: check refine.json, or give --max-steps more", fit.result)

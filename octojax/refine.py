@@ -39,6 +39,7 @@ The optimiser is optimistix' Levenberg–Marquardt through
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import equinox as eqx
@@ -154,7 +155,8 @@ def _initial_curves(points, k: int):
 class RigRefinement(eqx.Module):
     """Result of :func:`refine_rig`.
 
-    rig : the refined cameras; scale : the factor applied for ``known_length`` (1 without);
+    rig : the refined cameras; scale : the factor applied for ``known_length`` (1 without;
+    NaN when the refined cameras reconstruct no frame, and the rig is left unscaled);
     before, after : :meth:`BackboneResiduals.rms` figures of the initial and refined rigs
     (pixels); calibration_rms : (V,) RMS reprojection error of the calibration points (pixels;
     zeros without points, NaN for a camera that sees none of them); num_steps, result : the
@@ -266,6 +268,14 @@ class _CurveFit(_Fit):
         return self.weighted(cams, d, ends, spacing=self.spacing_weight * spacing)
 
 
+def _length_scale(rig, curves, valid, params, known_length) -> float:
+    """The factor that makes the median arc length of the backbones ``rig`` reconstructs
+    ``known_length``; NaN when it reconstructs no frame."""
+    lengths = np.asarray(reconstruct(rig, curves, valid, params).length)
+    lengths = lengths[np.isfinite(lengths)]
+    return float(known_length) / float(np.median(lengths)) if lengths.size else math.nan
+
+
 def refine_rig(
     rig: Rig,
     curves: Float[Array, "V T N 2"],
@@ -366,8 +376,7 @@ def refine_rig(
         raise InputError("no frame has a 3D backbone with the initial rig: check the 2D "
                          "backbones and that the rig's cameras are in the right order.")
     if known_length is not None and rig.units is not None:
-        lengths = np.asarray(reconstruct(rig, curves, valid, params).length)
-        median = float(np.median(lengths[np.isfinite(lengths)]))
+        median = float(known_length) / _length_scale(rig, curves, valid, params, known_length)
         # the initial rig's scale is its units' to within percent: a factor of 3 or more is
         # a length in another unit, which would leave the refined rig rescaled but still
         # labelled with the old unit
@@ -406,17 +415,16 @@ def refine_rig(
     refined = rig.replace(ba.cameras)
     scale = 1.0
     if known_length is not None:
-        lengths = np.asarray(reconstruct(refined, curves, valid, params).length)
-        lengths = lengths[np.isfinite(lengths)]
-        if lengths.size:
-            scale = float(known_length) / float(np.median(lengths))
+        scale = _length_scale(refined, curves, valid, params, known_length)
+        if np.isfinite(scale):
             cams = eqx.tree_at(lambda c: c.translation, ba.cameras,
                                ba.cameras.translation * scale)
             refined = rig.replace(cams)
     after = backbone_residuals(refined, curves, valid, params)
     curves3d = None
     if method == "curves":  # scaling the translations scales the world about its origin
-        curves3d = ba.points_world.reshape(curves.shape[1], n_curve_points, 3) * scale
+        curves3d = (ba.points_world.reshape(curves.shape[1], n_curve_points, 3)
+                    * (scale if np.isfinite(scale) else 1.0))
     r = extra.calibration(ba.cameras)
     calibration_rms = jnp.sqrt(jnp.sum(r * r, axis=(1, 2)) / jnp.maximum(seen.sum(1), 1))
     if with_points:  # a camera that sees none of the markers has no error to report, not 0

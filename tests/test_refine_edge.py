@@ -66,3 +66,27 @@ def test_a_camera_without_markers_has_no_marker_error_and_the_rig_keeps_its_fiel
     assert (fit.rig.names, fit.rig.image_sizes, fit.rig.units) == (
         rig.names, rig.image_sizes, rig.units)
     assert np.all(np.isfinite(np.asarray(fit.rig.P)))
+
+
+def test_known_length_with_no_frame_after_the_fit_says_so(scene, monkeypatch):
+    """When the refined cameras reconstruct no frame, ``known_length`` cannot set the scale:
+    it was silently left at 1, as if the length had been applied. Now the scale is NaN (the
+    rig as fitted, its baseline held) and curves3d stays finite."""
+    import equinox as eqx
+
+    import octojax.refine as refine
+
+    m, rig, x, valid = scene
+    real = refine.reconstruct
+
+    def no_lengths_but_the_initial(r, *args, **kwargs):  # as if the fit had lost every frame
+        out = real(r, *args, **kwargs)
+        return out if r is rig else eqx.tree_at(lambda b: b.length, out, out.length * np.nan)
+
+    monkeypatch.setattr(refine, "reconstruct", no_lengths_but_the_initial)
+    fit = refine_rig(rig, x, valid, params=PARAMS, method="curves",
+                     known_length=float(np.median(m.length)))
+    assert np.isnan(fit.scale)
+    c0, c1 = np.asarray(rig.cameras.center), np.asarray(fit.rig.cameras.center)
+    assert np.isclose(np.linalg.norm(c1[1] - c1[0]), np.linalg.norm(c0[1] - c0[0]), rtol=1e-6)
+    assert np.all(np.isfinite(np.asarray(fit.curves3d)))
