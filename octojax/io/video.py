@@ -277,9 +277,6 @@ def read_video(path: str | Path, frames: tuple[int, int] | None = None) -> np.nd
                 )
             out.append(gray)
         return np.stack(out)
-    if not path.is_file():
-        raise InputError(f"{path}: file or folder not found.")
-    _refuse_image_file(path)
     cap = _open_capture(path)
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -311,9 +308,6 @@ def iter_frames(path: str | Path, frames: list[int]):
                 raise InputError(f"{path}: holds {len(files)} images; no frame {f}.")
             yield _read_frame_image(files[f])
         return
-    if not path.is_file():
-        raise InputError(f"{path}: file or folder not found.")
-    _refuse_image_file(path)
     cap = _open_capture(path)
     try:
         yield from _decode(cap, path, frames, int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
@@ -351,6 +345,10 @@ def _decode(cap: cv2.VideoCapture, path: Path, frames, n: int, to_end: bool = Fa
 
 
 def _open_capture(path: Path) -> cv2.VideoCapture:
+    """An opened OpenCV capture of the video file ``path`` (not a folder), or an InputError."""
+    if not path.is_file():
+        raise InputError(f"{path}: file or folder not found.")
+    _refuse_image_file(path)
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         cap.release()
@@ -382,9 +380,6 @@ def video_info(path: str | Path) -> tuple[int, int, int, float | None]:
         paths = frame_files(path)
         img = read_image(paths[0])  # the size as read_video reads it (EXIF orientation)
         return len(paths), int(img.shape[1]), int(img.shape[0]), None
-    if not path.is_file():
-        raise InputError(f"{path}: file or folder not found.")
-    _refuse_image_file(path)
     cap = _open_capture(path)
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
