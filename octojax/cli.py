@@ -843,6 +843,10 @@ def build_parser() -> argparse.ArgumentParser:
     ob.add_argument("--image-size", type=_size, default=None, help="WIDTHxHEIGHT of the images")
     common(ob)
     ob.set_defaults(func=cmd_calibrate_object)
+    # -v after the command too (octojax track config.toml -v); not given there, the main's stays
+    for q in [*sub.choices.values(), *csub.choices.values()]:
+        q.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                       help="debug logging")
     return p
 
 

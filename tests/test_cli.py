@@ -274,3 +274,15 @@ def test_ctrl_c_is_one_line_and_status_130(monkeypatch, capsys):
     monkeypatch.setattr(octojax.cli, "cmd_report", interrupted)  # as if stopped mid-report
     assert main(["report", "somewhere"]) == 130
     assert capsys.readouterr().err.strip() == "octojax: interrupted"
+
+
+@pytest.mark.parametrize("argv", [["-v", "track", "c.toml", "--out", "o"],
+                                  ["track", "c.toml", "--out", "o", "-v"],
+                                  ["calibrate", "checkerboard", "--images", "x", "--out", "o.toml",
+                                   "--verbose"]])
+def test_verbose_goes_before_or_after_the_command(argv):
+    """`-v` was accepted only before the command: `octojax track config.toml -v` was an
+    'unrecognized arguments' error."""
+    assert build_parser().parse_args(argv).verbose
+    assert not build_parser().parse_args([a for a in argv if a not in ("-v", "--verbose")]
+                                         ).verbose
