@@ -20,6 +20,10 @@ import numpy as np
 from octojax.errors import InputError
 from octojax.io.images import IMAGE_SUFFIXES, expand_image_list, read_image
 
+#: suffixes of raw elementary streams (a Raspberry Pi camera's .h264): no container, so no
+#: frame rate or count; FFmpeg reports 25 fps for them whatever they were recorded at
+RAW_STREAMS = (".h264", ".264", ".avc", ".h265", ".265", ".hevc", ".mjpeg", ".mjpg")
+
 
 def frame_files(folder: Path) -> list[Path]:
     """The images of a frame folder in frame order: by name, the numbers in names by value
@@ -370,10 +374,11 @@ def video_info(path: str | Path) -> tuple[int, int, int, float | None]:
     Returns
     -------
     n_frames, width, height : int
-        Count as reported by the container (may be approximate for some codecs); size in
-        pixels.
+        Count as reported by the container (may be approximate for some codecs; 0 when it
+        does not say); size in pixels.
     fps : float or None
-        Frames per second; None for image folders or when the video does not say.
+        Frames per second; None for image folders, raw streams (:data:`RAW_STREAMS`) or when
+        the video does not say.
     """
     path = Path(path)
     if path.is_dir():
@@ -388,4 +393,6 @@ def video_info(path: str | Path) -> tuple[int, int, int, float | None]:
         fps = float(cap.get(cv2.CAP_PROP_FPS))
     finally:
         cap.release()
-    return n, w, h, (fps if math.isfinite(fps) and fps > 0 else None)
+    if path.suffix.lower() in RAW_STREAMS:  # FFmpeg's 25 fps there is a default, not the rate
+        fps = math.nan
+    return max(n, 0), w, h, (fps if math.isfinite(fps) and fps > 0 else None)

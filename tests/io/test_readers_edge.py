@@ -185,3 +185,18 @@ def test_probability_masks_are_refused(tmp_path):
         read_masks(tmp_path / "p.npz")
     write_npz(tmp_path / "b.npz", masks=(prob > 0.5).astype(np.float32))  # 0/1 floats are fine
     np.testing.assert_array_equal(read_masks(tmp_path / "b.npz"), prob > 0.5)
+
+
+def test_a_raw_stream_has_no_frame_rate(tmp_path):
+    """A raw MJPEG / H.264 stream (a Raspberry Pi camera's .h264) has no container: FFmpeg
+    reported 25 fps for one recorded at 10, which the pipeline took as the rate (every speed
+    2.5× off), and a frame count of about -1.9e14. Now the rate is unknown (the config must
+    give recording.fps) and the count 0; the frames still read."""
+    path = tmp_path / "cam0.mjpeg"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    assert writer.isOpened()
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    assert video_info(path) == (0, 64, 48, None)
+    assert read_video(path).shape == (5, 48, 64)
