@@ -36,8 +36,8 @@ run interrupted at any point never leaves a folder that looks complete. Failures
 wrong in one recording (a user mistake in its config, a missing video, a bug) is recorded with
 its message in the summary and the traceback in ``OUT/<name>/error.txt``; the other recordings
 go on. Mistakes in the dataset itself (a missing folder, a manifest without a ``config``
-column, two recordings of one name, OUT a file) stop before any work with one
-:class:`~octojax.errors.InputError`.
+column, two recordings of one name, or of names differing only in case, OUT a file) stop
+before any work with one :class:`~octojax.errors.InputError`.
 
 Each task runs in float32, as ``octojax track`` does, whatever the worker's global JAX setting
 (a thread-local ``jax.enable_x64(False)``). A process runs one task at a time, even a Dask
@@ -49,10 +49,12 @@ prints nothing: progress goes through callbacks.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
 import os
+import shutil
 import threading
 import time
 import traceback as tb
@@ -62,6 +64,7 @@ from pathlib import Path
 
 from octojax.errors import InputError
 from octojax.io.arrays import json_text
+from octojax.io.results import check_output_folder
 from octojax.pipeline import track_config
 
 #: the marker of a completed result in ``OUT/<name>/``, written last
@@ -147,6 +150,15 @@ def _default_name(config: Path) -> str:
 
 
 def _read_manifest(path: Path) -> list[BatchItem]:
+    try:
+        return _read_manifest_rows(path)
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: the manifest is not UTF-8 text ({e.reason} at byte "
+                         f"{e.start}); save it as UTF-8 (in a spreadsheet: \"CSV UTF-8\")."
+                         ) from None
+
+
+def _read_manifest_rows(path: Path) -> list[BatchItem]:
     with path.open(newline="", encoding="utf-8-sig") as fh:
         reader = csv.DictReader(fh)
         columns = [c.strip() for c in reader.fieldnames or []]
@@ -185,7 +197,8 @@ def find_recordings(dataset: str | Path) -> list[BatchItem]:
     folder name, or the file's stem when it is not called config.toml).
 
     Raises :class:`InputError` for a missing dataset, a folder without recordings, a manifest
-    without a ``config`` column or rows, and two recordings with one name.
+    without a ``config`` column or rows or not UTF-8, and two recordings with one name (or
+    names differing only in case: one folder on macOS's and Windows' file systems).
     """
     path = Path(dataset).expanduser()
     if not path.exists():
@@ -202,13 +215,16 @@ def find_recordings(dataset: str | Path) -> list[BatchItem]:
         items = _read_manifest(path)
     else:
         raise InputError(f"{path}: not a folder or a .csv manifest; {_dataset_help()}.")
-    seen: dict[str, Path] = {}
+    # names differing only in case are one folder on macOS's and Windows' file systems
+    seen: dict[str, BatchItem] = {}
     for item in items:
-        if item.name in seen:
-            raise InputError(f"{path}: two recordings are named {item.name!r} ({seen[item.name]}"
+        other = seen.setdefault(item.name.casefold(), item)
+        if other is not item:
+            names = (repr(item.name) if other.name == item.name
+                     else f"{other.name!r} and {item.name!r} (one folder where case is ignored)")
+            raise InputError(f"{path}: two recordings are named {names} ({other.config}"
                              f" and {item.config}); their outputs would overwrite each other. "
                              "Give each a distinct value in a `name` column.")
-        seen[item.name] = item.config
     return items
 
 
@@ -231,8 +247,11 @@ def _completed(item: BatchItem, out: Path) -> BatchRecord | None:
     if done.get("config") != str(item.config) or done.get("config_sha256", digest) != digest:
         return None
     keep = {k: done.get(k) for k in ("frames", "valid_frames", "wall_s", "track_s", "compile_s")}
-    return BatchRecord(item.name, item.config, "skipped", accuracy=done.get("accuracy") or {},
-                       **keep)
+    # json_text wrote an undefined figure (NaN: no valid point) as null: NaN again, as the
+    # "ok" record had it
+    accuracy = {k: float("nan") if v is None else v
+                for k, v in (done.get("accuracy") or {}).items()}
+    return BatchRecord(item.name, item.config, "skipped", accuracy=accuracy, **keep)
 
 
 def _digest(config: Path) -> str | None:
@@ -356,13 +375,19 @@ def _run_local(pending, out: Path, workers: int, report, pictures: bool) -> None
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(_run_task, item, out, pictures): (i, item)
                    for i, item in pending}
-        for fut in as_completed(futures):
-            i, item = futures[fut]
-            try:
-                record = fut.result()
-            except Exception as e:  # the worker process died (memory?) or could not start
-                record = _lost(item, e, "the worker process")
-            report(i, record)
+        try:
+            for fut in as_completed(futures):
+                i, item = futures[fut]
+                try:
+                    record = fut.result()
+                except Exception as e:  # the worker process died (memory?) or could not start
+                    record = _lost(item, e, "the worker process")
+                report(i, record)
+        except BaseException:
+            # interrupted (Ctrl-C): drop the tasks not started yet, else leaving the pool would
+            # wait for every one of them (running ones finish, unreported)
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
 
 
 def _run_dask(pending, out: Path, scheduler, report, pictures: bool) -> None:
@@ -376,6 +401,10 @@ def _run_dask(pending, out: Path, scheduler, report, pictures: bool) -> None:
         except OSError as e:
             raise InputError(f"{scheduler}: no Dask scheduler answers there ({e}); start one "
                              "(`dask scheduler`) or check the address.") from None
+        except ValueError as e:  # no port, the dashboard's http:// link
+            raise InputError(f"{scheduler!r}: not a Dask scheduler's address ({e}); give the "
+                             "one the scheduler prints, e.g. tcp://host:8786 (not its "
+                             "dashboard's http:// link).") from None
     else:
         client = scheduler if not own else distributed.Client(scheduler, set_as_default=False)
     futures = {}
@@ -429,13 +458,16 @@ def run_batch(
         first); on_record : called with each finished recording's record.
 
     A recording that fails is recorded as "failed" with its error and the batch goes on;
-    mistakes in the dataset or ``out`` raise :class:`InputError` before any work.
+    mistakes in the dataset or ``out`` raise :class:`InputError` before any work. A summary
+    that cannot be rewritten midway (open in a spreadsheet) does not stop the batch: an
+    InputError at the end names it.
     """
     items = find_recordings(dataset)
     out = Path(out).expanduser().resolve()
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: is a file; the output must be a folder (it gets one "
                          f"sub-folder per recording and {SUMMARY}).")
+    check_output_folder(out)  # below a file, or not writable: named before any work
     if scheduler is None:
         workers = 1 if workers is None else workers
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -444,6 +476,9 @@ def run_batch(
         if workers is not None:
             raise InputError("workers is for local runs; a Dask cluster has its own workers "
                              "(leave workers out, or scheduler to run locally).")
+        if isinstance(scheduler, str) and not scheduler.strip():
+            raise InputError("the Dask scheduler's address is empty; give the one the "
+                             "scheduler prints, e.g. tcp://host:8786.")
         _import_distributed()  # a clear message before any work
     out.mkdir(parents=True, exist_ok=True)
 
@@ -451,14 +486,22 @@ def run_batch(
     # earlier batch in OUT never stands for this one's
     done = [None if force else _completed(item, out) for item in items]
     records = [BatchRecord(item.name, item.config, "pending") for item in items]
-    _write_summary(out / SUMMARY, records)
-    count = 0
+    summary = out / SUMMARY
+    try:
+        _write_summary(summary, records)
+    except OSError as e:
+        raise InputError(_unwritable(summary, e)) from None
+    count, unwritten = 0, None
 
     def report(i: int, record: BatchRecord) -> None:
-        nonlocal count
+        nonlocal count, unwritten
         records[i] = record
         count += 1
-        _write_summary(out / SUMMARY, records)
+        try:
+            _write_summary(summary, records)
+            unwritten = None
+        except OSError as e:  # e.g. open in a spreadsheet, which locks it on Windows:
+            unwritten = e     # the batch goes on, and tries again with the next recording
         if on_record is not None:
             on_record(record)
         if progress is not None:
@@ -477,7 +520,19 @@ def run_batch(
             _run_local(pending, out, workers, report, pictures)
         else:
             _run_dask(pending, out, scheduler, report, pictures)
+    if unwritten is not None:
+        try:
+            _write_summary(summary, records)
+        except OSError as e:
+            raise InputError(f"{_unwritable(summary, e)} The recordings' results are in their "
+                             "folders: run the same command again to write it (finished "
+                             "recordings are skipped).") from None
     return list(records)
+
+
+def _unwritable(summary: Path, e: OSError) -> str:
+    return (f"{summary}: cannot be written ({e.strerror or e}); close it where it is open (a "
+            "spreadsheet locks the file) or make it writable.")
 
 
 def slurm_cluster(
@@ -507,10 +562,38 @@ def slurm_cluster(
     if jobs < 0 or cores < 1:
         raise InputError(f"a SLURM cluster needs jobs ≥ 0 and cores ≥ 1; got jobs={jobs}, "
                          f"cores={cores}.")
+    from dask.utils import parse_bytes
+
+    try:
+        parse_bytes(memory)
+    except (TypeError, ValueError):
+        raise InputError(f"memory per SLURM job {memory!r} (--slurm-memory): not an amount of "
+                         "memory; give e.g. 16GB.") from None
+    if jobs and shutil.which("sbatch") is None:  # else the batch would wait for no worker
+        raise InputError("running on SLURM submits jobs with `sbatch`, which is not on this "
+                         "machine's PATH; run the batch on the cluster's login node (where "
+                         "`sbatch` works), or give a running Dask scheduler (--scheduler).")
     # one Dask thread per job (cores=1): a recording already uses every core through XLA
     cluster = SLURMCluster(cores=1, processes=1, job_cpu=cores, memory=memory,
                            walltime=walltime, queue=queue, account=account,
                            job_extra_directives=list(job_extra), **kwargs)
     if jobs:
-        cluster.scale(jobs=jobs)
+        # cluster.scale(jobs=jobs), but submitting now (scale only schedules it, and a failed
+        # sbatch is then logged from Dask's loop while the batch waits for workers forever)
+        try:
+            while len(cluster.worker_spec) < jobs:
+                cluster.worker_spec.update(cluster.new_worker_spec())
+            cluster.sync(cluster._correct_state)
+        except Exception as e:
+            from distributed.core import Status
+
+            for job in cluster.workers.values():  # the refused one never started: closing
+                if job.status == Status.created:  # asserts on it unless it is marked failed
+                    job.status = Status.failed
+            with contextlib.suppress(Exception):  # the message below is the one that matters
+                cluster.close()
+            why = str(e).partition("stderr:")[2].strip() or f"{type(e).__name__}: {e}"
+            raise InputError(f"SLURM did not take the job(s): {' '.join(why.split())}; check "
+                             "the --slurm-* options (partition, account, memory, walltime)."
+                             ) from None
     return cluster
