@@ -28,9 +28,20 @@ RAW_STREAMS = (".h264", ".264", ".avc", ".h265", ".265", ".hevc", ".mjpeg", ".mj
 def frame_files(folder: Path) -> list[Path]:
     """The images of a frame folder in frame order: by name, the numbers in names by value
     (``img2.png`` before ``img10.png``, as camera software that does not zero-pad names
-    them). Multi-page TIFFs, whose pages past the first would be dropped, are refused."""
+    them). Multi-page TIFFs, whose pages past the first would be dropped, are refused, and so
+    is a folder of numbered images with others beside them (``frame_0001.png`` … and a stray
+    ``background.png``, which would be read as a frame)."""
     paths = sorted(expand_image_list(folder), key=lambda p: [  # digit runs at odd places
         int(t) if k % 2 else t for k, t in enumerate(re.split(r"(\d+)", p.name))])
+    patterns: dict[str, list[Path]] = {}
+    for p in paths:  # the name with its numbers as #: frame_#.png
+        patterns.setdefault(re.sub(r"\d+", "#", p.name.lower()), []).append(p)
+    groups = sorted(patterns.values(), key=len, reverse=True)
+    if len(groups) > 1 and re.search(r"\d", groups[0][0].name):  # numbered frames, and others
+        listing = "; ".join(f"{len(g)} like {g[0].name}" for g in groups[:4])
+        raise InputError(f"{folder}: the images are named in {len(groups)} patterns ({listing}"
+                         f"{'; …' if len(groups) > 4 else ''}); a frame folder must hold its "
+                         "frames only, one name pattern numbered by frame: move the others out.")
     for p in paths:
         if p.suffix.lower() in {".tif", ".tiff"}:
             _refuse_tiff_stack(p)

@@ -200,3 +200,19 @@ def test_a_raw_stream_has_no_frame_rate(tmp_path):
     writer.release()
     assert video_info(path) == (0, 64, 48, None)
     assert read_video(path).shape == (5, 48, 64)
+
+
+def test_a_stray_image_beside_numbered_frames_is_refused(tmp_path):
+    """A frame folder of numbered images and one more of the same size (a background picture,
+    a snapshot) read the stray one as a frame, shifting every later frame against the other
+    cameras'. Now it is named; folders of unnumbered images (a.png, b.png) still read."""
+    from octojax.io.masks import read_masks
+
+    write_image_folder(tmp_path / "f", _ramp(3))
+    cv2.imwrite(str(tmp_path / "f" / "background.png"), _ramp(1)[0])
+    for read in (read_video, read_masks, video_info):
+        with pytest.raises(InputError, match=r"3 like frame0000\.png; 1 like background\.png"):
+            read(tmp_path / "f")
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / name), _ramp(1)[0])
+    assert read_video(tmp_path).shape[0] == 2

@@ -229,7 +229,7 @@ def test_masks_by_frame_number_and_of_one_size(tmp_path):
     assert np.array_equal(read_masks(tmp_path / "plain.npz", (1, 3)), masks[1:])
     folder = tmp_path / "pngs"
     write_image_folder(folder, np.zeros((2, 8, 9), np.uint8))
-    cv2.imwrite(str(folder / "z_last.png"), np.zeros((8, 10), np.uint8))
+    cv2.imwrite(str(folder / "frame0002.png"), np.zeros((8, 10), np.uint8))
     with pytest.raises(InputError, match="one size"):
         read_masks(folder)
 
