@@ -155,7 +155,7 @@ def _typed(table: dict, types: dict[str, type], where: str, path: Path) -> dict:
 def _points(value, where: str, path: Path, ncols: int, min_rows: int) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an int beyond float
         a = None
     if a is None or a.ndim != 2 or a.shape[1] != ncols or len(a) < min_rows:
         form = "[x, y]" if ncols == 2 else "[x, y, frame]"

@@ -198,7 +198,8 @@ class _Handler(BaseHTTPRequestHandler):
             if what == "toggle" and method == "POST":
                 b = self._body()
                 try:
-                    x, y, f = float(b["x"]), float(b["y"]), int(b["frame"])
+                    # a click is in the nearest frame, as check_clicks rounds it
+                    x, y, f = float(b["x"]), float(b["y"]), round(float(b["frame"]))
                 except (KeyError, TypeError, ValueError, OverflowError):
                     raise InputError("toggle needs numbers x, y and frame.") from None
                 return self._json(session.toggle(v, x, y, f))

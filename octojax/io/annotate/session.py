@@ -14,6 +14,8 @@ Coordinates are the config's: video pixels (x, y), frames counted in the whole v
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import shutil
 import threading
@@ -192,6 +194,11 @@ class AnnotationSession:
         self._basis = _basis(doc)
         if "annotation" not in doc:
             return None
+        doc, dropped = _without_nonfinite_clicks(doc)
+        for v, k, row in dropped:
+            self.warnings.append(f"annotation[{v}].clicks[{k}] = {row} is not a number: that "
+                                 "click was dropped; the view's other saved clicks are kept "
+                                 "(Save writes them without it).")
         try:
             return read_annotations(doc, len(self.config.videos), self.path)
         except InputError as err:
@@ -212,6 +219,17 @@ class AnnotationSession:
         view.video = read_video(path, frames)
         view.start = 0 if frames is None else frames[0]
         T = view.video.shape[0]
+        if saved is not None:  # a bad saved click is dropped and said; the others are kept
+            clicks = np.asarray(saved.clicks, float).reshape(-1, 3)
+            good = np.ones(len(clicks), bool)
+            for k, click in enumerate(clicks):
+                try:
+                    self._check_clicks(view, click, f"{view.name}: annotation[{v}].clicks[{k}]")
+                except InputError as err:
+                    good[k] = False
+                    self.warnings.append(f"{err} That click was dropped; the view's other saved "
+                                         "clicks are kept (Save writes them without it).")
+            saved = dataclasses.replace(saved, clicks=clicks[good])
         if self.config.masks is not None:
             view.masks = read_masks(self.config.masks[v], (view.start, view.start + T))
             if view.masks.shape != view.video.shape:
@@ -266,13 +284,8 @@ class AnnotationSession:
                     self.warnings.append(f"{view.name}: the saved level {saved.level} is above "
                                          f"this pyramid's {view.n_levels} levels; level "
                                          f"{level} is shown (and saved unless changed).")
-        clicks = np.asarray(saved.clicks, float).reshape(-1, 3)
-        try:
-            self._check_clicks(view, clicks)
-        except InputError as err:
-            self.warnings.append(f"{view.name}: the saved clicks were dropped ({err}).")
-            clicks = np.zeros((0, 3))
-        view.state = ViewState(level, clicks, saved.proximal_polygon, saved.distal_polygon,
+        view.state = ViewState(level, saved.clicks, saved.proximal_polygon,
+                               saved.distal_polygon,
                                auto=saved.level == "auto" and level is not None)
         view.note = "from the config's saved annotation"
 
@@ -390,18 +403,23 @@ class AnnotationSession:
         view.edited = True
         return self.state(v)
 
-    def _check_clicks(self, view: View, clicks: np.ndarray) -> None:
-        check_clicks(view.name, clicks, view.size, view.start, view.video.shape[0])
+    def _check_clicks(self, view: View, clicks: np.ndarray, who: str | None = None) -> None:
+        check_clicks(view.name if who is None else who, clicks, view.size, view.start,
+                     view.video.shape[0])
 
-    def toggle(self, v: int, x: float, y: float, frame: int) -> dict:
-        """A click on the segment under (x, y) in ``frame`` at the current level: remove the
-        clicks already in that segment, or add this one when there are none. Only the frames
-        ``View.clickable`` take clicks (the others belong to an earlier window too)."""
+    def toggle(self, v: int, x: float, y: float, frame: float) -> dict:
+        """A click on the segment under (x, y) in ``frame`` (rounded to the nearest) at the
+        current level: remove the clicks already in that segment, or add this one when there
+        are none. Only the frames ``View.clickable`` take clicks (the others belong to an
+        earlier window too)."""
         view = self._usable(v)
         if view.pyramid is None:
             raise InputError(f"{view.name}: the silhouettes come from [segmentation] masks; "
                              "there are no segments to click.")
         lo, hi = (view.start + f for f in view.clickable)
+        if not np.isfinite(frame):
+            raise InputError(f"{view.name}: click frame {frame} is not a number.")
+        frame = round(float(frame))  # the nearest frame, as check_clicks and the segmentation
         if not lo <= frame < hi:
             raise InputError(f"{view.name}: frame {frame} takes no clicks; click in frames "
                              f"{lo}–{hi - 1} (the others are segmented from another window).")
@@ -568,12 +586,13 @@ class AnnotationSession:
             table["proximal_polygon"] = point_rows(s.proximal)
             table["distal_polygon"] = point_rows(s.distal)
         text = tomlkit.dumps(doc)
-        tmp = self.path.with_name(f".{self.path.name}.annotate.tmp")
+        target = self.path.resolve()  # a symlinked config: its file is replaced, the link kept
+        tmp = target.with_name(f".{target.name}.annotate.tmp")
         try:  # a temporary file replaces the config only once it is whole and loads
             tmp.write_text(text)
             load_config(tmp)
-            shutil.copymode(self.path, tmp)
-            os.replace(tmp, self.path)
+            shutil.copymode(target, tmp)
+            os.replace(tmp, target)
         except InputError as err:
             raise InputError(f"not saved: {self.path} with these annotations would not load "
                              f"({str(err).replace(str(tmp), str(self.path))}).") from None
@@ -582,6 +601,25 @@ class AnnotationSession:
         finally:
             tmp.unlink(missing_ok=True)
         return self.path
+
+
+def _without_nonfinite_clicks(doc: dict) -> tuple[dict, list]:
+    """A parsed config without the clicks that hold NaN or ±inf (which would make
+    :func:`read_annotations` refuse every table), and those clicks as (view, index, row)."""
+    notes = doc.get("annotation")
+    if not isinstance(notes, list):
+        return doc, []
+    dropped, tables = [], []
+    for v, t in enumerate(notes):
+        rows = t.get("clicks") if isinstance(t, dict) else None
+        bad = [k for k, row in enumerate(rows if isinstance(rows, list) else [])
+               if isinstance(row, list) and any(isinstance(c, float) and not math.isfinite(c)
+                                                for c in row)]
+        if bad:
+            dropped += [(v, k, rows[k]) for k in bad]
+            t = {**t, "clicks": [row for k, row in enumerate(rows) if k not in bad]}
+        tables.append(t)
+    return {**doc, "annotation": tables}, dropped
 
 
 def _basis(doc: dict) -> tuple:
