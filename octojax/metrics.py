@@ -93,30 +93,79 @@ def _pooled(d) -> dict[str, float]:
 
 
 def mask_iou(masks, truth) -> np.ndarray:
-    """Intersection over union per frame of two (..., H, W) bool stacks → (...)."""
+    """Intersection over union per frame of two (..., H, W) bool stacks → (...); 1.0 where both
+    are empty (:func:`evaluate` leaves such frames out of its mean)."""
     masks, truth = np.asarray(masks, bool), np.asarray(truth, bool)
     inter = np.sum(masks & truth, axis=(-2, -1))
     union = np.sum(masks | truth, axis=(-2, -1))
     return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
 
 
+def _listed(frames) -> str:
+    """Frame numbers for a message: the first five, and how many in all."""
+    f = [int(x) for x in frames]
+    return ", ".join(map(str, f[:5])) + (f" … ({len(f)} frames)" if len(f) > 5 else "")
+
+
+def _true_curves(truth: dict, key: str, frames: np.ndarray, n_views: int | None = None):
+    """The truth's curves at the result's frames: backbone3d (T', m, 3) → (T, m, 3) when
+    ``n_views`` is None, else backbone2d (V, T', m, 2) → (V, T, m, 2); a ValueError naming
+    what does not fit (shape, views, frames, NaN/inf, a 3D curve of length 0)."""
+    a = np.asarray(truth[key])
+    want, D, lead = ("(T', m, 3)", 3, 1) if n_views is None else ("(V, T', m, 2)", 2, 2)
+    if (a.ndim != lead + 2 or a.shape[-1] != D or a.shape[-2] < 2
+            or not np.issubdtype(a.dtype, np.number)):
+        raise ValueError(f"the truth's {key} has shape {a.shape} ({a.dtype}), not {want}: "
+                         "numbers, m >= 2 points per curve, base → tip.")
+    if n_views is None and frames.max() >= len(a):
+        raise ValueError(f"the result has frame {frames.max()} but the truth only {len(a)}"
+                         " frames.")
+    if n_views is not None and (frames.max() >= a.shape[1] or len(a) != n_views):
+        raise ValueError(f"the truth's {key} has shape {a.shape}, but the result has "
+                         f"{n_views} views and frame {frames.max()}.")
+    a = a[..., frames, :, :].astype(float)
+    for v, ok in enumerate(np.isfinite(a).all(axis=(-2, -1)).reshape(-1, len(frames))):
+        if not ok.all():
+            where = "" if n_views is None else f" in view {v}"
+            raise ValueError(f"the truth's {key} holds NaN or inf{where} at frame(s) "
+                             f"{_listed(frames[~ok])}: the figures need a whole true curve at "
+                             "every frame of the result; give a truth without gaps there, or "
+                             "evaluate a result of the annotated frames only.")
+    if n_views is None:
+        zero = np.sum(np.linalg.norm(np.diff(a, axis=1), axis=-1), axis=1) <= 0
+        if zero.any():
+            raise ValueError(f"the truth's {key} has length 0 at frame(s) "
+                             f"{_listed(frames[zero])} (all its points coincide).")
+    return a
+
+
 def evaluate(result: dict, truth: dict) -> dict:
     """Accuracy of a run (arrays as :func:`octojax.io.results.read_result` gives) against a
-    truth (as ``octojax synth`` writes: backbone3d (T', n, 3), backbone2d (V, T', n, 2), masks
-    (V, T', H, W); frames matched by the result's ``frame`` indices).
+    truth (as ``octojax synth`` writes: backbone3d (T', m, 3), backbone2d (V, T', m, 2), masks
+    (V, T', H, W); m points per curve, base → tip, any m >= 2; frames matched by the result's
+    ``frame`` indices, so the truth must cover frames 0 … max(frame) of the video files).
 
-    Returns a dict: ``backbone3d`` (median, p95 of point distances in world units and as % of
-    the true length, pooled over valid points), ``tip`` / ``base`` (median over frames of the
-    end-point distances, world units and %), ``length`` (median |length error|, and %),
-    ``valid_frames`` / ``valid_points`` (fractions), ``backbone2d`` (per view: median, p95 px),
-    ``iou`` (per view: mean silhouette IoU).
+    Returns a dict: ``backbone3d`` (median, p95 of the distances from the result's valid
+    points to the true curve, in world units and as % of the true length, pooled over all
+    frames), ``tip`` / ``base`` (median, over the frames with a 3D backbone, of the distance
+    between the curve's end point and the true one, valid or not; world units and %),
+    ``length`` (median |length error| over those frames, and %), ``valid_frames`` (the
+    fraction of the result's frames with a 3D backbone), ``valid_points`` (the fraction of
+    valid points over all frames), ``frames`` (the result's frame count), ``backbone2d`` (per
+    view: median, p95 px, pooled over the valid 2D points), ``iou`` (per view: mean silhouette
+    IoU over the frames where the truth's or the result's silhouette is not empty; NaN where
+    there is none). A figure without any frame to cover is NaN.
+
+    A ValueError names a truth that does not fit the result: another shape, fewer frames or
+    views, NaN/inf at one of the result's frames, a 3D curve of length 0.
     """
-    frames = np.asarray(result["frame"], int)
-    t3 = np.asarray(truth["backbone3d"], float)
-    if frames.max() >= len(t3):
-        raise ValueError(f"the result has frame {frames.max()} but the truth only {len(t3)}"
-                         " frames.")
-    t3 = t3[frames]
+    frames = np.asarray(result["frame"]).astype(int).reshape(-1)
+    if frames.size == 0:
+        raise ValueError("the result has no frames; there is nothing to evaluate.")
+    if frames.min() < 0:
+        raise ValueError(f"the result has frame {frames.min()}; its frames must be indices "
+                         "(0 and up) in the video files, as octojax track writes them.")
+    t3 = _true_curves(truth, "backbone3d", frames)
     P, ok = np.asarray(result["points3d"], float), np.asarray(result["valid3d"], bool)
     T = len(frames)
     dists, rel, tips, bases, lengths = [], [], [], [], []
@@ -149,36 +198,39 @@ def evaluate(result: dict, truth: dict) -> dict:
         "valid_frames": float(np.mean(np.any(ok, axis=1))), "valid_points": float(np.mean(ok)),
         "frames": T,
     }
-    def per_view(key, like):  # the truth's (V, T', …) array at the result's frames
-        a = np.asarray(truth[key])
-        if a.ndim < 2 or frames.max() >= a.shape[1] or len(a) != len(like):
-            raise ValueError(f"the truth's {key} has shape {a.shape}, but the result has "
-                             f"{len(like)} views and frame {frames.max()}.")
-        return a[:, frames]
-
     if "backbone2d" in truth and "points2d" in result:
-        t2 = per_view("backbone2d", result["points2d"]).astype(float)
         p2, ok2 = np.asarray(result["points2d"], float), np.asarray(result["valid2d"], bool)
+        t2 = _true_curves(truth, "backbone2d", frames, len(p2))
         out["backbone2d"] = []
         for v in range(p2.shape[0]):
             d = [curve_distances(p2[v, f][ok2[v, f]], t2[v, f]) for f in range(T)
                  if ok2[v, f].any()]
             out["backbone2d"].append(_pooled(np.concatenate(d) if d else []))
     if "masks" in truth and "masks" in result:
-        tm = per_view("masks", result["masks"]).astype(bool)
-        if tm.shape[2:] != np.shape(result["masks"])[2:]:
+        rm, tm = np.asarray(result["masks"], bool), np.asarray(truth["masks"])
+        if rm.ndim != 4 or rm.shape[1] != T:
+            raise ValueError(f"the result's masks have shape {rm.shape}, not (V, {T}, H, W) for"
+                             f" its {T} frames: its silhouettes.npz is another run's; run "
+                             "octojax track again.")
+        if tm.ndim != 4 or frames.max() >= tm.shape[1] or len(tm) != len(rm):
+            raise ValueError(f"the truth's masks has shape {tm.shape}, but the result has "
+                             f"{len(rm)} views and frame {frames.max()}.")
+        tm = tm[:, frames].astype(bool)
+        if tm.shape[2:] != rm.shape[2:]:
             raise ValueError(f"the truth's masks are {tm.shape[3]}×{tm.shape[2]} images, the "
-                             f"result's {np.shape(result['masks'])[3]}×"
-                             f"{np.shape(result['masks'])[2]}.")
-        out["iou"] = [float(np.mean(mask_iou(result["masks"][v], tm[v])))
-                      for v in range(tm.shape[0])]
+                             f"result's {rm.shape[3]}×{rm.shape[2]}.")
+        out["iou"] = []
+        for v in range(len(rm)):  # frames without an arm in either silhouette left out
+            iou = mask_iou(rm[v], tm[v])[np.any(rm[v] | tm[v], axis=(-2, -1))]
+            out["iou"].append(float(np.mean(iou)) if iou.size else float("nan"))
     return out
 
 
 def accuracy_tables(report: dict, names) -> tuple[list[tuple], list[tuple]]:
     """:func:`evaluate`'s figures as table rows, for the CLI and the report: the 3D rows
     (error, world units, % of arm length) and the per-view 2D rows (view, 2D median px,
-    2D p95 px, silhouette IoU; empty without 2D figures)."""
+    2D p95 px, silhouette IoU, "-" where undefined; empty without 2D backbone or IoU
+    figures)."""
     def f(x, digits=2):  # "-" where undefined: NaN, or null as evaluation.json stores it
         return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
@@ -188,7 +240,9 @@ def accuracy_tables(report: dict, names) -> tuple[list[tuple], list[tuple]]:
               ("tip, median", f(tip["median"]), f(tip["median_percent"])),
               ("base, median", f(base["median"]), f(base["median_percent"])),
               ("length error, median", f(length["median"]), f(length["median_percent"]))]
-    rows2d = [(names[v] if v < len(names) else f"view {v}", f(e["median"]), f(e["p95"]),
-               f(report["iou"][v], 3) if "iou" in report else "-")
-              for v, e in enumerate(report.get("backbone2d", []))]
+    b2, iou = report.get("backbone2d") or [], report.get("iou") or []
+    rows2d = [(names[v] if v < len(names) else f"view {v}",
+               *((f(b2[v]["median"]), f(b2[v]["p95"])) if v < len(b2) else ("-", "-")),
+               f(iou[v], 3) if v < len(iou) else "-")
+              for v in range(max(len(b2), len(iou)))]
     return rows3d, rows2d
