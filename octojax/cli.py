@@ -103,12 +103,14 @@ class _Progress:
               flush=True)
 
 
-def _print_evaluation(report: dict, names) -> None:
+def _print_evaluation(report: dict, names, units: str | None = "mm") -> None:
     from octojax.metrics import accuracy_tables
 
     rows3d, rows2d = accuracy_tables(report, names)
-    print(f"\n3D backbone accuracy over {report['frames']} frames (world units = mm):")
-    _print_table(rows3d, ("error", "mm", "% of arm length"))
+    unit = units or "world units"
+    print(f"\n3D backbone accuracy over {report['frames']} frames (world units = "
+          f"{units or 'unknown: the calibration does not say'}):")
+    _print_table(rows3d, ("error", unit, "% of arm length"))
     print(f"\nvalid frames {100 * report['valid_frames']:.1f} %, valid points "
           f"{100 * report['valid_points']:.1f} %")
     if rows2d:
@@ -463,8 +465,8 @@ def cmd_evaluate(args) -> int:
         report = evaluate(result, truth)
     except ValueError as e:
         raise InputError(f"{args.truth}: {e}") from None
-    names = read_run(args.result).get("cameras", [])
-    _print_evaluation(report, names)
+    run = read_run(args.result)
+    _print_evaluation(report, run.get("cameras", []), run.get("units"))
     path = args.result / "evaluation.json"
     path.write_text(json_text(report) + "\n")
     print(f"\nwrote {path}")

@@ -72,6 +72,19 @@ def test_track_and_evaluate_commands(demo, tmp_path, capsys):
     assert same["backbone3d"]["median"] == pytest.approx(first["backbone3d"]["median"])
 
 
+def test_evaluate_prints_the_results_own_unit(demo, tmp_path, capsys):
+    """`evaluate` said "world units = mm" and headed the column mm whatever unit the result
+    was tracked in (a rig calibrated in metres got its figures labelled mm)."""
+    result = tmp_path / "r"
+    shutil.copytree(demo / "result", result)
+    run = json.loads((result / "run.json").read_text())
+    for units, said in (("cm", "world units = cm"), (None, "world units = unknown")):
+        (result / "run.json").write_text(json.dumps(run | {"units": units}))
+        assert main(["evaluate", str(result), "--truth", str(demo / "scene" / "truth.npz")]) == 0
+        printed = capsys.readouterr().out
+        assert said in printed and (units is None or f" {units} " in printed), printed
+
+
 def test_evaluate_refuses_a_truth_of_fewer_frames_or_views(demo, tmp_path, capsys):
     truth = read_npz(demo / "scene" / "truth.npz")
     for key, cut in (("masks", np.s_[:, :2]), ("backbone2d", np.s_[:1])):
