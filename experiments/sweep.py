@@ -198,7 +198,7 @@ def parse_params(options: list[str], config=None) -> dict[str, list]:
         if name not in table:
             hint = difflib.get_close_matches(name, table, n=1, cutoff=0.0)
             by_key = [n for n in table if n.split(".")[-1] == name.split(".")[-1]]
-            guess = (by_key or hint)[0] if (by_key or hint) else None
+            guess = " or ".join(by_key or hint[:1])  # every section that has the key
             raise InputError(f"{where}: {name!r} is not a config parameter"
                              + (f" (did you mean {guess}?)" if guess else "")
                              + f". Valid keys: {_valid_keys_listing(table)}.")

@@ -115,6 +115,10 @@ def test_parameter_names_and_values_are_checked(swept):
     with pytest.raises(InputError, match=r"'curve.th_dist' is not a config parameter \(did "
                        r"you mean backbone.th_dist\?\).*\[reconstruction\].*smoothing"):
         sweep_script.parse_params(["curve.th_dist=2,3"])
+    # a key in two sections: both named (only the first was)
+    with pytest.raises(InputError, match=r"did you mean backbone.smoothing or "
+                                         r"reconstruction.smoothing\?"):
+        sweep_script.parse_params(["skeleton.smoothing=1"])
     with pytest.raises(InputError, match="'abc' is not a number"):
         sweep_script.parse_params(["skeleton.threshold=1,abc"])
     for values in ("1,2,", "1,,2"):
