@@ -27,7 +27,7 @@ import numpy as np
 from skimage.graph import MCP_Geometric
 
 from octojax.errors import InputError
-from octojax.segment.pyramid import check_intensities
+from octojax.segment.pyramid import _RANGE_SLACK, check_intensities
 
 _BACKGROUND_FRAMES = 64  # frames sampled to estimate the background
 _CANDIDATE_FRAMES = 8  # frames tried per click
@@ -46,20 +46,63 @@ def _check_video(video) -> np.ndarray:
 
 
 def _check_silhouettes(silhouettes) -> np.ndarray:
-    silhouettes = np.asarray(silhouettes)
+    try:
+        silhouettes = np.asarray(silhouettes)
+    except ValueError:  # ragged frames
+        raise InputError("`silhouettes` must be one (T, H, W) array (frames of one size); got "
+                         "frames of different sizes.") from None
     if silhouettes.ndim != 3 or min(silhouettes.shape) < 1:
         raise InputError("`silhouettes` must have shape (T, H, W) with T, H, W ≥ 1; got"
                          f" {silhouettes.shape}.")
+    if np.issubdtype(silhouettes.dtype, np.floating) and \
+            not np.isin(silhouettes, (0.0, 1.0)).all():
+        raise InputError(f"`silhouettes` holds values other than 0 and 1 ({silhouettes.dtype},"
+                         " e.g. a network's probabilities, or NaN), which would all count as"
+                         " inside; threshold them first (e.g. silhouettes > 0.5).")
     return silhouettes.astype(bool, copy=False)
+
+
+def _scalar(value):
+    """``value`` as a Python int or float when it is one real number (Python, numpy or JAX
+    scalar, 0-d array; not a bool or a string), else None."""
+    if isinstance(value, (str, bytes)) or np.ndim(value) != 0:
+        return None
+    try:
+        item = np.asarray(value).item()
+    except (TypeError, ValueError):
+        return None
+    return item if isinstance(item, (int, float)) and not isinstance(item, bool) else None
+
+
+def _whole(value):
+    """``value`` as an int when it is a whole number (3, numpy/JAX integers, 3.0), else None."""
+    x = _scalar(value)
+    return int(x) if x is not None and np.isfinite(x) and x == int(x) else None
+
+
+def _count(value, name: str) -> int:
+    """A count ≥ 1 (``n``, ``n_frames``), or an InputError naming it."""
+    n = _whole(value)
+    if n is None or n < 1:
+        raise InputError(f"`{name}` must be a whole number ≥ 1; got {value!r}.")
+    return n
 
 
 def _frame_range(frames, T: int) -> tuple[int, int]:
     """``frames`` (start, stop) checked against T frames; None: all of them."""
-    start, stop = (0, T) if frames is None else (int(frames[0]), int(frames[1]))
-    if not 0 <= start < stop <= T:
-        raise InputError(f"`frames` must be (start, stop) with 0 ≤ start < stop ≤ {T}; got"
-                         f" {frames}.")
-    return start, stop
+    if frames is None:
+        return 0, T
+    bounds = None
+    if not isinstance(frames, (str, bytes)):
+        try:
+            bounds = [_whole(f) for f in frames]
+        except TypeError:  # not a sequence
+            pass
+    if bounds is None or len(bounds) != 2 or None in bounds \
+            or not 0 <= bounds[0] < bounds[1] <= T:
+        raise InputError(f"`frames` must be (start, stop), two whole numbers with 0 ≤ start <"
+                         f" stop ≤ {T}; got {frames!r}.")
+    return bounds[0], bounds[1]
 
 
 def _sample(T: int, n: int) -> np.ndarray:
@@ -78,13 +121,22 @@ def _given_background(background, video) -> np.ndarray:
     video's own when None."""
     if background is None:
         return _background(video)
-    background = np.asarray(background, np.float32)
+    try:
+        background = np.asarray(background, np.float32)
+    except (TypeError, ValueError):
+        raise InputError(f"`background` must be an (H, W) image of intensities; got "
+                         f"{type(background).__name__} (make it with background(video)).") \
+            from None
     if background.shape != video.shape[1:]:
         raise InputError(f"`background` must have the frames' shape {video.shape[1:]}; got "
                          f"{background.shape} (make it with background(video)).")
-    if not np.isfinite(background).all() or background.min() < 0:
-        raise InputError("`background` must hold finite intensities ≥ 0 (make it with "
+    if not np.isfinite(background).all():
+        raise InputError("`background` must hold finite intensities in [0, 1] (make it with "
                          "background(video)).")
+    lo, hi = float(background.min()), float(background.max())
+    if lo < -_RANGE_SLACK or hi > 1 + _RANGE_SLACK:
+        raise InputError(f"`background` must hold intensities in [0, 1], as the video's; its "
+                         f"values span [{lo:.4g}, {hi:.4g}] (make it with background(video)).")
     return background
 
 
@@ -186,13 +238,12 @@ def composite(video, n_frames: int = 8, background: np.ndarray | None = None) ->
     the video, if already made.
     """
     video = _check_video(video)
-    if int(n_frames) < 1:
-        raise InputError(f"`n_frames` must be ≥ 1; got {n_frames}.")
+    n_frames = _count(n_frames, "n_frames")
     background = _given_background(background, video)
     out = background.copy()
     best = np.zeros_like(background)
     H, W = background.shape
-    for f in _sample(len(video), int(n_frames)):
+    for f in _sample(len(video), n_frames):
         score = _score(video[f], background, _THRESHOLD)
         found = _dilate(_clean(_hysteresis(score, _THRESHOLD, 2 * _THRESHOLD),
                                _min_area(H, W)), 9)
@@ -221,8 +272,8 @@ def motion_masks(video, threshold: float = _THRESHOLD, frames: tuple[int, int] |
     """
     video = _check_video(video)
     start, stop = _frame_range(frames, len(video))
-    if not threshold > 0:
-        raise InputError(f"`threshold` must be > 0 (noise σ); got {threshold}.")
+    if _scalar(threshold) is None or not 0 < _scalar(threshold) < np.inf:
+        raise InputError(f"`threshold` must be a finite number > 0 (noise σ); got {threshold!r}.")
     return _masks(video, _given_background(background, video), range(start, stop),
                   threshold)[0]
 
@@ -259,12 +310,11 @@ def propose_clicks(video, frames: tuple[int, int] | None = None, n: int = 3,
     video = _check_video(video)
     T = len(video)
     start, stop = _frame_range(frames, T)
-    if int(n) < 1:
-        raise InputError(f"`n` (the most clicks) must be ≥ 1; got {n}.")
+    n = _count(n, "n")
     background = _given_background(background, video)
     # ν from up to 64 frames of the whole video; candidates: up to 8 frames of each part.
     chunks = [c[_sample(len(c), _CANDIDATE_FRAMES)]
-              for c in np.array_split(np.arange(start, stop), min(int(n), stop - start))]
+              for c in np.array_split(np.arange(start, stop), min(n, stop - start))]
     sampled = _sample(T, _BACKGROUND_FRAMES)
     needed = np.union1d(sampled, np.concatenate(chunks))
     masks, cores = _masks(video, background, needed, _THRESHOLD)
@@ -333,7 +383,7 @@ def propose_polygons(silhouettes, margin: float = 8.0) -> tuple[np.ndarray, np.n
     the image and not overlapping. Raises InputError when no frame has a usable silhouette.
     """
     silhouettes = _check_silhouettes(silhouettes)
-    if not 0 <= margin < np.inf:
+    if _scalar(margin) is None or not 0 <= _scalar(margin) < np.inf:
         raise InputError(f"`margin` must be a finite number of px ≥ 0; got {margin}.")
     T, H, W = silhouettes.shape
     found = [_ends(s) for s in silhouettes]
@@ -441,6 +491,9 @@ def _swept(track, radius, shape):
     every position as a disk, consecutive positions joined (not a convex hull)."""
     canvas = np.zeros(shape, np.uint8)
     p = np.round(track).astype(int)
+    # A disk of radius H + W about a point of the image holds the image (and OpenCV refuses
+    # lines thicker than 32767 px): larger radii draw the same.
+    radius = np.minimum(radius, shape[0] + shape[1])
     for i in range(len(track)):
         rr = int(np.ceil(radius[i]))
         cv2.circle(canvas, (int(p[i, 0]), int(p[i, 1])), rr, 255, -1)
