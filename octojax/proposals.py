@@ -27,7 +27,7 @@ import numpy as np
 from skimage.graph import MCP_Geometric
 
 from octojax.errors import InputError
-from octojax.segment.pyramid import _RANGE_SLACK, check_intensities
+from octojax.segment.pyramid import RANGE_SLACK, check_intensities
 
 _BACKGROUND_FRAMES = 64  # frames sampled to estimate the background
 _CANDIDATE_FRAMES = 8  # frames tried per click
@@ -134,7 +134,7 @@ def _given_background(background, video) -> np.ndarray:
         raise InputError("`background` must hold finite intensities in [0, 1] (make it with "
                          "background(video)).")
     lo, hi = float(background.min()), float(background.max())
-    if lo < -_RANGE_SLACK or hi > 1 + _RANGE_SLACK:
+    if lo < -RANGE_SLACK or hi > 1 + RANGE_SLACK:
         raise InputError(f"`background` must hold intensities in [0, 1], as the video's; its "
                          f"values span [{lo:.4g}, {hi:.4g}] (make it with background(video)).")
     return background

@@ -45,7 +45,7 @@ from octojax.segment.coarsen import (
 from octojax.segment.graph import Graph, voxel_graph
 from octojax.segment.host import host_threads, in_blocks, stacked
 
-_RANGE_SLACK = 1e-6  # intensities this far outside [0, 1] pass (float rounding)
+RANGE_SLACK = 1e-6  # intensities this far outside [0, 1] pass (float rounding)
 _FINE_NODES = 1 << 20
 """Levels of more aggregates than this pad their node count in fine buckets (≤ 25 %), the
 others to a power of two (small levels of different videos then share their shapes, and
@@ -204,7 +204,7 @@ def check_intensities(volume, name: str) -> np.ndarray:
     if not (np.isfinite(lo) and np.isfinite(hi)):
         raise InputError(f"`{name}` holds NaN or inf; give intensities in [0, 1] (frames "
                          "that could not be read must be left out or filled).")
-    if lo < -_RANGE_SLACK or hi > 1 + _RANGE_SLACK:
+    if lo < -RANGE_SLACK or hi > 1 + RANGE_SLACK:
         raise InputError(f"`{name}` must hold intensities in [0, 1]; its values span "
                          f"[{lo:.4g}, {hi:.4g}] (rescale, e.g. (v − min) / (max − min), or "
                          "clip).")
