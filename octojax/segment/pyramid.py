@@ -193,7 +193,11 @@ def build_pyramid(volume, params: SWAParams | None = None, keep_graphs: bool = F
 def check_intensities(volume, name: str) -> np.ndarray:
     """``volume`` as a (T, H, W) float array of finite intensities in [0, 1] (floats narrower
     than 32 bits — float16, bfloat16 — as float32), or an InputError naming ``name``."""
-    volume = np.asarray(volume)
+    try:
+        volume = np.asarray(volume)
+    except ValueError:  # a list of frames of different sizes
+        raise InputError(f"`{name}` must be one (T, H, W) array; got frames of different "
+                         "sizes.") from None
     if volume.ndim != 3 or min(volume.shape) < 1:
         raise InputError(f"`{name}` must have shape (T, H, W) with T, H, W ≥ 1; got "
                          f"{volume.shape}.")

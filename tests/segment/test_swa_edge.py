@@ -166,3 +166,11 @@ def test_auto_level_checks_max_share(share):
 
     with pytest.raises(InputError, match="max_share"):
         auto_level(build_pyramid(_volume()), [[5, 4, 0]], max_share=share)
+
+
+def test_frames_of_different_sizes_are_named():
+    """A list of frames of different sizes raised numpy's raw "inhomogeneous shape" error."""
+    from octojax.segment.pyramid import check_intensities
+
+    with pytest.raises(InputError, match="frames of different sizes"):
+        check_intensities([np.zeros((4, 5)), np.zeros((4, 6))], "video")
