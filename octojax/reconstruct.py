@@ -2,8 +2,9 @@
 
 Per frame: the 2D curves (distorted pixels, as traced in the videos) are undistorted with each
 camera's lens model; the reference view's curve (with two views: the one with more valid
-points; with more: the one the others match with the fewest bridged points) is matched to
-every other view along epipolar lines (:func:`~octojax.geometry.match_curves`);
+points; with more: the one the others match with the most direct, not bridged, points — with
+four or more, among the views whose points the others support about as well as the best
+one's) is matched to every other view along epipolar lines (:func:`~octojax.geometry.match_curves`);
 each reference point is triangulated from every view where it matched (linear N-view DLT;
 with three or more views, bridged matches are left out where two direct ones remain,
 :func:`~octojax.geometry.triangulate`; a point behind a camera, or whose rays meet at less than
@@ -116,7 +117,8 @@ class Backbone3D(eqx.Module):
     reprojection_error : (..., N) pixels (RMS over the views with a 2D backbone, less a view
     outvoted by three or more others: flag ``view_outvoted``);
     flags : (...) bitmask of :data:`FLAGS`; length : (...) arc length; matched : (..., V) the
-    share of reference points matched in each view; reference : (...) the reference view.
+    share of reference points triangulated with each view (0 for an outvoted view);
+    reference : (...) the reference view.
     """
 
     points: Float[Array, "*batch N 3"]
@@ -126,6 +128,18 @@ class Backbone3D(eqx.Module):
     length: Float[Array, "*batch"]
     matched: Float[Array, "*batch V"]
     reference: Int[Array, "*batch"]
+
+
+def has_backbone(curves: Float[Array, "*batch N 2"], valid: Bool[Array, "*batch N"]
+                 ) -> Bool[Array, "*batch"]:
+    """Whether each 2D curve (..., N, 2) px counts as a view's backbone: two valid points at
+    least :data:`MIN_EXTENT` px apart in x or y (a curve piled onto one point, e.g. from a
+    tracker that lost the arm, is none)."""
+    lo = jnp.min(jnp.where(valid[..., None], curves, jnp.inf), axis=-2)
+    hi = jnp.max(jnp.where(valid[..., None], curves, -jnp.inf), axis=-2)
+    counts = jnp.sum(valid, axis=-1)
+    extent = jnp.max(jnp.where(counts[..., None] > 0, hi - lo, 0.0), axis=-1)
+    return (counts >= 2) & (extent >= MIN_EXTENT)
 
 
 def describe_flags(flags: int) -> list[str]:
@@ -223,29 +237,39 @@ def _support(P, X, curves, valid, has_view, tolerance):
 
 def _from_reference(P, curves, valid, has_view, ref, match, params):
     """The reference view's points (N) triangulated from their matches in every view (``match``:
-    :func:`~octojax.geometry.match_curves` from ``ref``, leading axis V). Returns the points
-    (N, 3), the views each is made from (V, N), where rays were too narrow (N,), the views
-    outvoted (V,) and whether any match was bridged."""
+    :func:`~octojax.geometry.match_curves` from ``ref``, leading axis V). Returns a dict: the
+    matches ``x`` (V, N, 2), where each view matched (``matched``, V × N) and was bridged
+    (``indirect``), the points ``X`` (N, 3) (NaN where not triangulated), the views each is
+    made from (``ok``, V × N), where rays were too narrow (``narrow``, N) and whether any
+    match was bridged (``bridged``)."""
     V = curves.shape[0]
     is_ref = (jnp.arange(V) == ref)[:, None]
     v_ref = valid[ref]
     x = jnp.where(is_ref[..., None], curves[ref][None], match.points)  # (V, N, 2)
     matched = jnp.where(is_ref, v_ref[None], match.valid)
     indirect = match.bridged & ~is_ref
-    bridged = jnp.any(indirect & has_view[:, None])
     X, ok, narrow = _triangulate_views(P, x, matched, indirect, curves, valid, has_view, params)
-    # A view left out of most points (a shifted or mistraced curve outvoted by three or more
-    # others) is left out of the frame: its points are triangulated again from the others,
-    # which alone judge the curve (the reprojection error). With fewer than three others, two
-    # against one is not settled by reprojection, and every view is kept.
-    judges = has_view & (_shares(ok, v_ref) >= 0.5)
+    return dict(x=x, matched=matched, indirect=indirect, X=X, ok=ok, narrow=narrow,
+                bridged=jnp.any(indirect & has_view[:, None]))
+
+
+def _outvote(P, curves, valid, has_view, v_ref, first, params):
+    """A view left out of most points (a shifted or mistraced curve outvoted by three or more
+    others) is left out of the frame: its points are triangulated again from the others,
+    which alone judge the curve (the reprojection error). With fewer than three others, two
+    against one is not settled by reprojection, and every view is kept. ``first``:
+    :func:`_from_reference`'s. Returns the points (N, 3), their views (V, N), the narrow rays
+    (N,) and the views outvoted (V,)."""
+    V = curves.shape[0]
+    judges = has_view & (_shares(first["ok"], v_ref) >= 0.5)
     judges = jnp.where(jnp.sum(judges) >= 3, judges, has_view)
     outvoted = has_view & ~judges
-    if V > 3:  # static: three judges besides an outvoted view need four views
-        again = _triangulate_views(P, x, matched, indirect, curves, valid, judges, params)
-        X, ok, narrow = jax.tree.map(lambda a, b: jnp.where(jnp.any(outvoted), a, b), again,
-                                     (X, ok, narrow))
-    return X, ok, narrow, outvoted, bridged
+    kept = (first["X"], first["ok"], first["narrow"])
+    if V < 4:  # static: three judges besides an outvoted view need four views
+        return *kept, outvoted
+    again = _triangulate_views(P, first["x"], first["matched"], first["indirect"], curves,
+                               valid, judges, params)
+    return *jax.tree.map(lambda a, b: jnp.where(jnp.any(outvoted), a, b), again, kept), outvoted
 
 
 def _triangulate_views(P, x, matched, indirect, curves, valid, use, params):
@@ -344,12 +368,7 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
                          "costs n_basis³ per frame); use n_basis ≤ the curves' points.")
     curves = jax.vmap(lambda c, ok: _smooth_2d(c, ok, params))(curves, valid)
     counts = jnp.sum(valid, axis=1)
-    # a view's curve counts when it has two valid points at least MIN_EXTENT px apart (a curve
-    # piled onto one point, e.g. from a tracker that lost the arm, is no backbone)
-    lo = jnp.min(jnp.where(valid[..., None], curves, jnp.inf), axis=1)
-    hi = jnp.max(jnp.where(valid[..., None], curves, -jnp.inf), axis=1)
-    extent = jnp.max(jnp.where(counts[:, None] > 0, hi - lo, 0.0), axis=-1)  # (V,) px
-    has_view = (counts >= 2) & (extent >= MIN_EXTENT)
+    has_view = has_backbone(curves, valid)
     views = jnp.arange(V)
 
     def matches_from(ref):
@@ -363,8 +382,7 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
 
     if V == 2:  # the view with more valid points is the reference
         ref = jnp.argmax(counts)
-        X, ok, narrow, outvoted, bridged = _from_reference(P, curves, valid, has_view, ref,
-                                                           matches_from(ref), params)
+        first = _from_reference(P, curves, valid, has_view, ref, matches_from(ref), params)
     else:
         # the reference is the view whose curve the others match best (most direct matches):
         # a view paired only with cameras whose baseline runs along the arm is a poor one
@@ -382,14 +400,16 @@ def _reconstruct_frame(P, curves, valid, params: ReconstructionParams):
             tried = jax.vmap(lambda r, m: _from_reference(P, curves, valid, has_view, r, m,
                                                           params))(views, every)
             support = jax.vmap(lambda X: _support(P, X, curves, valid, has_view,
-                                                  params.max_view_error))(tried[0])
+                                                  params.max_view_error))(tried["X"])
             best = jnp.max(jnp.where(has_view, support, 0.0))
             ref = jnp.argmax(jnp.where(support >= best - 0.25, score, -1.0))
-            X, ok, narrow, outvoted, bridged = jax.tree.map(lambda a: a[ref], tried)
+            first = jax.tree.map(lambda a: a[ref], tried)
         else:
             ref = jnp.argmax(score)
-            X, ok, narrow, outvoted, bridged = _from_reference(
-                P, curves, valid, has_view, ref, jax.tree.map(lambda a: a[ref], every), params)
+            first = _from_reference(P, curves, valid, has_view, ref,
+                                    jax.tree.map(lambda a: a[ref], every), params)
+    X, ok, narrow, outvoted = _outvote(P, curves, valid, has_view, valid[ref], first, params)
+    bridged = first["bridged"]
     v_ref = valid[ref]
     X_ok = jnp.all(jnp.isfinite(X), axis=-1)
 
