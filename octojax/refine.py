@@ -57,6 +57,7 @@ from octojax.reconstruct import (
     ReconstructionParams,
     _curve_distances,
     _reconstruct,
+    has_backbone,
     reconstruct,
     undistorted_curves,
 )
@@ -117,7 +118,7 @@ def _residuals_of(rig, X, curves, valid):
     P = rig.P
     d = jax.vmap(lambda Xt, c, ok: _curve_distances(P, Xt, c, ok), in_axes=(0, 1, 1))(
         X, und, valid)  # (T, V, n)
-    view_ok = jnp.any(valid, axis=-1)  # (V, T)
+    view_ok = has_backbone(und, valid)  # (V, T), as reconstruct counts views
     d = jnp.where(frame_ok[:, None, None] & view_ok.T[..., None], d, 0.0)
 
     ends_2d = _ends_2d(und, valid)
@@ -255,7 +256,7 @@ class _CurveFit(_Fit):
         X = points.reshape(T, -1, 3)
         und, valid = undistorted_curves(rig, self.curves, self.valid)
         P = rig.P
-        view_ok = jnp.any(valid, axis=-1)  # (V, T)
+        view_ok = has_backbone(und, valid)  # (V, T), as reconstruct counts views
         use = self.frame_ok[None] & view_ok  # (V, T)
         d = jax.vmap(lambda Xt, c, ok: _curve_distances(P, Xt, c, ok), in_axes=(0, 1, 1))(
             X, und, valid)  # (T, V, K)

@@ -90,3 +90,16 @@ def test_known_length_with_no_frame_after_the_fit_says_so(scene, monkeypatch):
     c0, c1 = np.asarray(rig.cameras.center), np.asarray(fit.rig.cameras.center)
     assert np.isclose(np.linalg.norm(c1[1] - c1[0]), np.linalg.norm(c0[1] - c0[0]), rtol=1e-6)
     assert np.all(np.isfinite(np.asarray(fit.curves3d)))
+
+
+def test_a_view_piled_onto_one_point_adds_no_residuals(scene):
+    """A view whose 2D backbone is one point repeated (a tracker that lost the arm) is no view
+    for reconstruct; refine still counted it: its curve distances and its one point, taken
+    as that view's base and tip, entered the residuals and pulled the cameras."""
+    from octojax.refine import backbone_residuals
+
+    _, rig, x, valid = scene
+    x = x.copy()
+    x[1, 1] = x[1, 1, 50]  # view 1, frame 1
+    r = backbone_residuals(rig, x, valid, PARAMS)
+    assert np.all(np.asarray(r.curve)[1, 1] == 0) and np.all(np.asarray(r.ends)[1, 1] == 0)
