@@ -463,8 +463,9 @@ def cmd_evaluate(args) -> int:
     truth = read_npz(args.truth, required=("backbone3d",))
     try:
         report = evaluate(result, truth)
-    except ValueError as e:
-        raise InputError(f"{args.truth}: {e}") from None
+    except ValueError as e:  # the result's own problems name the result, the others the truth
+        where = args.result if str(e).startswith("the result") else args.truth
+        raise InputError(f"{where}: {e}") from None
     run = read_run(args.result)
     _print_evaluation(report, run.get("cameras", []), run.get("units"))
     path = args.result / "evaluation.json"

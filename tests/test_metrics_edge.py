@@ -161,3 +161,8 @@ def test_cli_evaluate_refuses_a_truth_with_nan(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "bad.npz: the truth's backbone3d holds NaN or inf at frame(s) 3" in err
     assert not (folder / "evaluation.json").exists()
+    # a problem of the result's names the result folder, not the truth
+    write_npz(folder / "silhouettes.npz", masks=result["masks"][:, :2])
+    assert main(["evaluate", str(folder), "--truth", str(tmp_path / "t.npz")]) == 2
+    err = capsys.readouterr().err
+    assert f"{folder}: the result's masks have shape" in err and "t.npz" not in err, err
