@@ -580,10 +580,14 @@ def slurm_cluster(
     if jobs:
         # cluster.scale(jobs=jobs), but submitting now (scale only schedules it, and a failed
         # sbatch is then logged from Dask's loop while the batch waits for workers forever)
+        correct = getattr(cluster, "_correct_state", None)  # distributed's SpecCluster
         try:
-            while len(cluster.worker_spec) < jobs:
-                cluster.worker_spec.update(cluster.new_worker_spec())
-            cluster.sync(cluster._correct_state)
+            if correct is None:  # another distributed: scale (a refusal is then only logged)
+                cluster.scale(jobs=jobs)
+            else:
+                while len(cluster.worker_spec) < jobs:
+                    cluster.worker_spec.update(cluster.new_worker_spec())
+                cluster.sync(correct)
         except Exception as e:
             from distributed.core import Status
 

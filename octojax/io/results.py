@@ -253,7 +253,9 @@ def read_backbones(source) -> dict:
     if len(names) != V:
         raise InputError(f"{len(names)} camera names for {V} views in the result.")
     if len(set(names)) != V:
-        raise InputError(f"the result's camera names must be unique; got {', '.join(names)}.")
+        raise InputError(f"the result's camera names must be unique; got {', '.join(names)} "
+                         "(rename the cameras in the calibration and in run.json's "
+                         "\"cameras\").")
     out["names"], out["run"] = names, run or {}
     if units is not None and (not isinstance(units, str) or not units.strip()):
         raise InputError(f"the result's units must be a unit such as \"mm\"; got {units!r}.")

@@ -351,10 +351,9 @@ def _decode(cap: cv2.VideoCapture, path: Path, frames, n: int, to_end: bool = Fa
         if not ok:
             if to_end and f >= n:
                 return
-            raise InputError(
-                f"{path}: frame {f} could not be decoded (the file reports {n} frames); "
-                "the video may be truncated or damaged."
-            )
+            reports = f" (the file reports {n} frames)" if n > 0 else ""
+            raise InputError(f"{path}: frame {f} could not be decoded{reports}; the video may "
+                             "be truncated or damaged.")
         at += 1
         yield _to_gray_float(img, f"{path}, frame {f}")
 

@@ -222,9 +222,9 @@ class AnnotationSession:
         if saved is not None:  # a bad saved click is dropped and said; the others are kept
             clicks = np.asarray(saved.clicks, float).reshape(-1, 3)
             good = np.ones(len(clicks), bool)
-            for k, click in enumerate(clicks):
+            for k, click in enumerate(clicks):  # named by their values (k counts without NaN)
                 try:
-                    self._check_clicks(view, click, f"{view.name}: annotation[{v}].clicks[{k}]")
+                    self._check_clicks(view, click, f"{view.name}: annotation[{v}].clicks")
                 except InputError as err:
                     good[k] = False
                     self.warnings.append(f"{err} That click was dropped; the view's other saved "
