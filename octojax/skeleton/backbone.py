@@ -127,8 +127,11 @@ class BackboneParams(eqx.Module):
         check("n_basis", lambda v: v <= self.max_points,
               f"≤ max_points = {self.max_points} (the spline is fitted to at most that many"
               " stroke points)")
-        # the nearest stroke neighbours are 1 px away; the radii also set array sizes
-        check("th_dist", lambda v: 1 <= v < math.inf, "finite and ≥ 1 (pixels)")
+        # a stroke's diagonal neighbours are √2 px away (a smaller radius cannot follow an
+        # 8-connected stroke); the radii also set array sizes
+        check("th_dist", lambda v: math.sqrt(2) <= v < math.inf,
+              "finite and ≥ 1.4142136 (pixels: √2, the distance of a stroke's diagonal"
+              " neighbours)")
         check("gap_dist", lambda v: self.th_dist <= v < math.inf,
               f"finite and ≥ th_dist = {self.th_dist} (pixels)")
         for name in ("max_turn", "gap_turn"):
@@ -195,6 +198,9 @@ def pad_polygon(polygon, size: int | None = None) -> np.ndarray:
     if polygon.ndim != 2 or polygon.shape[1] != 2 or len(polygon) < 3:
         raise InputError("a polygon must have shape (M ≥ 3, 2) pixels (x, y); got"
                          f" {polygon.shape}.")
+    if not np.isfinite(polygon).all():
+        raise InputError("a polygon's vertices must be finite pixels (x, y); got NaN or inf at"
+                         f" vertex {np.flatnonzero(~np.isfinite(polygon).all(1)).tolist()}.")
     size = -(-len(polygon) // 32) * 32 if size is None else size
     if size < len(polygon):
         raise InputError(f"cannot pad a polygon of {len(polygon)} vertices to {size}.")
@@ -395,8 +401,17 @@ def trace_backbone(
     """
     params = traced_floats(BackboneParams() if params is None else params)
     prox, dist = _polygons("trace_backbone", proximal, distal)
-    return _trace(jnp.asarray(points, bool), jnp.asarray(mask, bool), prox, dist, params,
-                  None if previous is None else jnp.asarray(previous, jnp.float32),
+    points, mask = jnp.asarray(points, bool), jnp.asarray(mask, bool)
+    if mask.ndim != 2 or points.shape != mask.shape or 0 in mask.shape:
+        raise InputError("trace_backbone needs points and mask of one shape (H, W), one frame "
+                         f"(track_backbones takes (T, H, W)); got {points.shape} and "
+                         f"{mask.shape}.")
+    if previous is not None:
+        previous = jnp.asarray(previous, jnp.float32)
+        if previous.shape != (params.n_points, 2):
+            raise InputError(f"trace_backbone's previous curve must have shape (n_points, 2) ="
+                             f" {(params.n_points, 2)}; got {previous.shape}.")
+    return _trace(points, mask, prox, dist, params, previous,
                   None if previous is None else jnp.asarray(
                       True if previous_valid is None else previous_valid, bool))
 
@@ -430,7 +445,10 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     ptsf = pts.astype(jnp.float32)
     if previous is not None:
         d_prev = jnp.min(jnp.linalg.norm(ptsf[:, None] - previous[None], axis=-1), axis=1)
-        valid = valid & ((d_prev <= params.max_jump) | ~previous_valid)
+        near_prev = (d_prev <= params.max_jump) | ~previous_valid
+        # No point near the prior (the body moved farther, or the prior was debris): trace
+        # this frame afresh (flagged ``jump``) rather than lose every frame from here on.
+        valid = valid & (near_prev | ~jnp.any(valid & near_prev))
     row = jnp.where(valid, ys + R, H + 2 * R)  # invalid points scatter out of bounds
     index = jnp.full((H + 2 * R, W + 2 * R), -1, jnp.int32)
     index = index.at[row, xs + R].set(jnp.arange(K, dtype=jnp.int32), mode="drop")
@@ -490,7 +508,10 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     u = s / jnp.maximum(total, 1e-6)
     coef = fit_smoothing_spline(xy, on.astype(jnp.float32), u, params.n_basis,
                                 params.smoothing)
-    dense = evaluate_spline(coef, jnp.linspace(0.0, 1.0, 8 * params.n_points, dtype=jnp.float32))
+    # ≥ 800 dense points (≤ 1 px apart on a 800 px arm) whatever n_points: the ends are
+    # trimmed and resampled on this polyline
+    n_dense = max(8 * params.n_points, 800)
+    dense = evaluate_spline(coef, jnp.linspace(0.0, 1.0, n_dense, dtype=jnp.float32))
     if params.trim_ends:
         lo, hi = _trimmed_interval(dense, mask, window=4 * params.gap_dist)
     else:
@@ -523,7 +544,9 @@ def _trace(points, mask, proximal, distal, params, previous, previous_valid):
     flags |= jnp.where((n_total > 0) & (used_fraction < params.min_used), bit["points_left"], 0)
     if previous is not None:
         moved = jnp.mean(jnp.linalg.norm(curve - previous, axis=-1))
-        flags |= jnp.where(previous_valid & (moved > params.max_jump), bit["jump"], 0)
+        has_curve = (flags & INVALID) == 0  # no jump test on an empty or short frame
+        flags |= jnp.where(has_curve & previous_valid & (moved > params.max_jump), bit["jump"],
+                           0)
     ok = (flags & INVALID) == 0
     curve = jnp.where(ok, curve, jnp.nan)
     return Backbone(curve, jnp.broadcast_to(ok, (params.n_points,)), flags,
@@ -543,9 +566,10 @@ def track_backbones(
 
     ``temporal=False`` (the paper): every frame alone, ``vmap`` over T. ``temporal=True``
     *(ours)*: ``lax.scan`` over T with the last valid curve as a prior — stroke points farther
-    than ``params.max_jump`` from it are ignored, the first start is the point nearest its
-    middle, the orientation follows it when there are no polygons, and a curve moving farther
-    than ``max_jump`` is flagged ``jump``.
+    than ``params.max_jump`` from it are ignored (unless that leaves none: then none is),
+    the first start is the point nearest its middle, the orientation follows it
+    when there are no polygons, and a curve moving farther than ``max_jump`` is flagged
+    ``jump``.
     """
     params = traced_floats(BackboneParams() if params is None else params)
     prox, dist = _polygons("track_backbones", proximal, distal)
@@ -554,6 +578,9 @@ def track_backbones(
     if points.ndim != 3 or points.shape != masks.shape:
         raise InputError("track_backbones needs points and masks of one shape (T, H, W); got "
                          f"{points.shape} and {masks.shape}.")
+    if 0 in masks.shape:
+        raise InputError("track_backbones needs at least one frame of at least one pixel; got"
+                         f" masks of shape {masks.shape}.")
     return _track(points, masks, prox, dist, params, temporal)
 
 
