@@ -84,7 +84,7 @@ def test_known_length_with_no_frame_after_the_fit_says_so(scene, monkeypatch):
         return out if r is rig else eqx.tree_at(lambda b: b.length, out, out.length * np.nan)
 
     monkeypatch.setattr(refine, "reconstruct", no_lengths_but_the_initial)
-    fit = refine_rig(rig, x, valid, params=PARAMS, method="curves",
+    fit = refine_rig(rig, x, valid, params=PARAMS, method="curves", max_steps=2,
                      known_length=float(np.median(m.length)))
     assert np.isnan(fit.scale)
     c0, c1 = np.asarray(rig.cameras.center), np.asarray(fit.rig.cameras.center)
