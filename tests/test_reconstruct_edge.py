@@ -156,7 +156,7 @@ def test_a_curve_piled_onto_one_point_is_no_view():
     """A view whose 2D backbone is one point repeated (a tracker that lost the arm) is left
     out as missing; with two views the frame fails (``too_few_views``). Before, a frame of one
     repeated point per view came out valid: a "curve" 0.0003 mm long, every point valid."""
-    m, rig, x = _setup("reach", views=3, frames=3, seed=0)
+    m, rig, x = _setup("reach", views=4, frames=4, seed=0)  # the shapes above: one compile
     x = x.copy()
     x[:, 1] = x[:, 1, 50:51] + 0.4 * np.arange(100)[:, None] / 100  # 0.4 px in all
     x[2, 2] = x[2, 2, 50]  # frame 2: view 2 only
@@ -168,5 +168,5 @@ def test_a_curve_piled_onto_one_point_is_no_view():
     assert flags[2] & FLAGS["view_missing"] and not flags[2] & FLAGS["too_few_views"]
     err = _relative_errors(out, m.backbone)
     assert np.median(err[2]) < 0.5, np.median(err[2])
-    two = reconstruct(type(rig).from_cameras([rig[0], rig[1]]), x[:2], valid[:2])
+    two = reconstruct(type(rig).from_cameras([rig[0], rig[1]]), x[:2, :2], valid[:2, :2])
     assert np.asarray(two.flags)[1] & FLAGS["too_few_views"]
