@@ -100,16 +100,3 @@ def images_in_chromium(tmp_path_factory):
         return json.loads(html.unescape(found.group(1)))
 
     return check
-
-
-# The files with the longest tests (compiles, a browser, fits) first: with xdist's
-# `--dist loadfile` the workers take files in this order, so they end on short files together
-# instead of one finishing a 2-minute file while the other waits.
-_LONGEST_FIRST = ("tests/test_pipeline.py", "tests/test_sweep.py", "tests/test_refine_rig.py",
-                  "tests/io/test_annotate.py", "tests/test_batch.py",
-                  "tests/skeleton/test_backbone.py", "tests/test_proposals.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: k for k, name in enumerate(_LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable
