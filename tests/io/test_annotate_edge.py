@@ -3,12 +3,14 @@ server, and saving when the config on disk changed or the write fails. Each must
 clear 4xx JSON error (never a 500) and leave the config as it was."""
 
 import json
+import math
 import socket
 import threading
 import urllib.error
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 import tomlkit
 
@@ -199,3 +201,78 @@ def test_a_saved_level_above_the_pyramid_is_said(folder, tmp_path):
     n = session.views[0].n_levels
     assert session.state(0)["level"] == n
     assert any("level 99" in w and f"{n}" in w for w in session.warnings), session.warnings
+
+
+# defects noticed in review: saving through a symlinked config, a fractional frame sent to
+# the toggle request, and one bad saved click
+
+def _copy_config(folder, cfg, edit=None):
+    """The folder's config at ``cfg`` (its paths made absolute), after ``edit(doc)``."""
+    doc = tomlkit.parse((folder / "config.toml").read_text())
+    doc["recording"]["videos"] = [str(folder / "cam0.avi"), str(folder / "cam1.avi")]
+    doc["recording"]["calibration"] = str(folder / "calibration.toml")
+    if edit is not None:
+        edit(doc)
+    cfg.write_text(tomlkit.dumps(doc))
+    return cfg
+
+
+def test_save_through_a_symlink_updates_its_target_and_keeps_the_link(folder, tmp_path):
+    """Defect: saving replaced a symlinked config with a regular file (os.replace onto the
+    link), so the link was lost and the file it named kept the old annotations."""
+    real = _copy_config(folder, tmp_path / "real.toml")
+    link = tmp_path / "config.toml"
+    link.symlink_to("real.toml")
+    session = AnnotationSession(link)
+    a = session.info()["views"][0]["clickable"][0]
+    clicks = [[20.0, 30.0, float(a)]]
+    session.update(0, {"clicks": clicks})
+    assert session.save() == link
+    assert link.is_symlink() and link.readlink().name == "real.toml"
+    assert load_config(real).annotations[0].clicks.tolist() == clicks
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_toggle_rounds_a_fractional_frame_as_clicks_are_rounded(folder, tmp_path):
+    """Defect: the toggle request truncated a fractional frame (2.7 → 2) where a click's frame
+    is rounded to the nearest everywhere else (io.config.check_clicks, the segmentation's
+    clicked_voxels); a frame that rounds outside the clickable frames is refused."""
+    session = AnnotationSession(_copy_config(folder, tmp_path / "config.toml"))
+    server = AnnotationServer(session, log=lambda text: None).start()
+    try:
+        lo, hi = session.info()["views"][0]["clickable"]
+        assert hi - lo >= 2
+        assert _call(server, "/api/view/0/state", b'{"clicks": []}')[0] == 200
+        body = json.dumps({"x": 40, "y": 60, "frame": lo + 0.7}).encode()
+        status, reply = _call(server, "/api/view/0/toggle", body)
+        assert status == 200, reply
+        assert reply["clicks"] == [[40.0, 60.0, float(lo + 1)]]
+        before = session.state(0)
+        body = json.dumps({"x": 40, "y": 60, "frame": hi - 0.3}).encode()  # frame hi, rounded
+        status, reply = _call(server, "/api/view/0/toggle", body)
+        assert status == 400 and f"frame {hi}" in reply["error"], reply
+        assert session.state(0) == before
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("bad, said", [
+    ([500.0, 10.0, 1.0], "click (500, 10) lies outside the 160×120 image"),
+    ([math.nan, 10.0, 1.0], "[nan, 10.0, 1.0] is not a number"),
+    ([10.0, 10.0, 40.0], "click frame 40 lies outside"),
+])
+def test_one_bad_saved_click_drops_only_that_click(folder, tmp_path, bad, said):
+    """Defect: one bad click in a view's saved [[annotation]] (outside the image or the
+    frames, or NaN) dropped all that view's clicks (NaN: every view's whole annotation). Now
+    only the bad click is dropped, and a warning names it and its table."""
+    good = load_config(folder / "config.toml").annotations
+
+    def add_bad(doc):
+        doc["annotation"][0]["clicks"].insert(1, bad)
+
+    session = AnnotationSession(_copy_config(folder, tmp_path / "config.toml", add_bad))
+    assert session.state(0)["clicks"] == np.round(good[0].clicks, 2).tolist()
+    assert session.state(1)["clicks"] == np.round(good[1].clicks, 2).tolist()
+    assert session.state(0)["note"] == "from the config's saved annotation"
+    warned = [w for w in session.warnings if "annotation[0].clicks" in w]
+    assert len(warned) == 1 and said in warned[0] and "dropped" in warned[0], session.warnings
