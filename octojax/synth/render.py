@@ -3,7 +3,8 @@
 The tube is a union of spheres swept along the backbone (a canal surface), their radii
 following the taper and their spacing a quarter of the local radius, so the surface is smooth
 to < 1 % of the radius. Each pixel's ray (through the lens model: distorted pixels are
-undistorted first) is intersected with every sphere; the front-most hit gives depth, normal and
+undistorted first) is intersected with every sphere (``cast_tube``; ``cast_tube_tiles`` per
+tile of pixels against the spheres that reach it); the front-most hit gives depth, normal and
 texture coordinates (arc length s, angle φ around the arm). Anti-aliasing is analytic: a
 pixel's coverage is ``clip(0.5 + e, 0, 1)`` where e is the pixel distance from the ray to the
 sphere's outline, taken as the maximum over spheres. The body is an ellipsoid, intersected the
@@ -73,6 +74,18 @@ def cast_tube(origin, rays, centres, radii, focal_px):
     off = off / jnp.maximum(jnp.linalg.norm(off, axis=1, keepdims=True), 1e-9)
     surface = c_sel + off * radii[idx][:, None]
     return coverage, depth, idx, surface
+
+
+@jax.jit
+def cast_tube_tiles(origin, rays, centres, radii, focal_px):
+    """:func:`cast_tube` per tile of pixels, each against its own spheres.
+
+    rays (N, Q, 3): N tiles of Q rays; centres (N, M, 3), radii (N, M): the spheres that can
+    reach each tile (padded with spheres behind the camera, which cover nothing). Returns
+    coverage, depth (N, Q), the sphere's index (N, Q) into the tile's M, and surface (N, Q, 3).
+    """
+    return jax.vmap(cast_tube, in_axes=(None, 0, 0, 0, None))(origin, rays, centres, radii,
+                                                               focal_px)
 
 
 @jax.jit

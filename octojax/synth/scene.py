@@ -24,7 +24,7 @@ from octojax.errors import InputError
 from octojax.geometry import Camera, Rig, look_at
 from octojax.params import is_int
 from octojax.synth.movements import Movement, make_movement
-from octojax.synth.render import cast_ellipsoid, cast_tube, pixel_rays, sphere_parameters
+from octojax.synth.render import cast_ellipsoid, cast_tube_tiles, pixel_rays, sphere_parameters
 
 
 @dataclass(frozen=True)
@@ -348,9 +348,8 @@ def make_scene(
             fx0 = int(np.clip(boxes[f][0] - x0, 0, wc - ww))
             fy0 = int(np.clip(boxes[f][1] - y0, 0, hc - wh))
             win = (slice(fy0, fy0 + wh), slice(fx0, fx0 + ww))
-            cov, depth, idx, surf = (np.asarray(a) for a in cast_tube(
-                origin, jnp.asarray(rays[win].reshape(-1, 3)), jnp.asarray(centres[f]),
-                jnp.asarray(r_sph), focal))
+            cov, depth, idx, surf = _cast_arm(np.asarray(cam.center), rays[win], centres[f],
+                                              r_sph, focal)
             cov, depth = cov.reshape(wh, ww), depth.reshape(wh, ww)
             arm_col = np.zeros((wh, ww))
             on = np.flatnonzero(cov.ravel() > 0)
@@ -409,6 +408,65 @@ def _check_size(size) -> None:
         shown = "x".join(map(str, size)) if isinstance(size, tuple | list) else repr(size)
         raise InputError(f"`size` (--size) must be WIDTHxHEIGHT integer pixels, at least"
                          f" {MIN_SIZE[0]}x{MIN_SIZE[1]} and no taller than wide; got {shown}.")
+
+
+def _cast_arm(origin, rays, centres, radii, focal, tile: int = 16):
+    """:func:`~octojax.synth.render.cast_tube` of the rays (h, w, 3) of a window, tile by tile
+    (``tile`` × ``tile`` pixels) against only the spheres that can cover a pixel of the tile:
+    the values of casting every ray against every sphere, for a fraction of the work (an arm
+    crosses a sixth of the tiles of its box, and each of those sees a sixth of its spheres).
+
+    A sphere of radius r at distance L covers nothing of a ray more than asin(r / L + 0.5 /
+    focal) from its centre's direction (coverage is ``clip(0.5 + e)`` with e the pixel distance
+    to its outline), so it is left out of a tile whose rays all lie farther: the angle from the
+    tile's mean ray to the centre, less the tile's angular radius, exceeds that (plus a quarter
+    pixel for rounding). Returns coverage, depth (h·w,) (0 and inf where no sphere reaches),
+    the shading sphere's index (h·w,) and the surface point (h·w, 3), both only meaningful
+    where the coverage is > 0.
+    """
+    h, w = rays.shape[:2]
+    th, tw = -(-h // tile), -(-w // tile)
+    padded = np.pad(rays, ((0, th * tile - h), (0, tw * tile - w), (0, 0)), mode="edge")
+    tiles = padded.reshape(th, tile, tw, tile, 3).swapaxes(1, 2).reshape(th * tw, tile * tile, 3)
+    t64 = tiles.astype(np.float64)
+    axis = t64.mean(1)
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    spread = np.arccos(np.clip(np.einsum("nqk,nk->nq", t64, axis).min(1), -1.0, 1.0))
+    oc = np.asarray(centres, np.float64) - origin[None]
+    dist = np.maximum(np.linalg.norm(oc, axis=1), 1e-12)
+    reach = np.arcsin(np.minimum(np.asarray(radii, np.float64) / dist + 0.5 / focal, 1.0))
+    angle = np.arccos(np.clip(axis @ (oc / dist[:, None]).T, -1.0, 1.0))
+    near = angle - spread[:, None] <= reach[None] + 0.25 / focal + 1e-9  # (tiles, spheres)
+    active = np.flatnonzero(near.any(1))
+    cov = np.zeros((len(tiles), tile * tile), rays.dtype)
+    depth = np.full((len(tiles), tile * tile), np.inf, rays.dtype)
+    idx = np.zeros((len(tiles), tile * tile), np.int64)
+    surf = np.zeros((len(tiles), tile * tile, 3), rays.dtype)
+    if len(active):
+        # Shapes in few sizes (one compilation for many frames and views): the active tiles
+        # padded to a power of two, their spheres to a multiple of 16. Each tile's spheres in
+        # index order (ties resolve as over all spheres), then index S: radius 0, behind the
+        # camera, covering nothing.
+        n = max(16, 1 << int(len(active) - 1).bit_length())
+        m = _bucket(int(near[active].sum(1).max()), 16)
+        order = np.argsort(~near[active], axis=1, kind="stable")[:, :m]
+        pick = np.where(np.take_along_axis(near[active], order, 1), order, len(centres))
+        pick = np.pad(pick, ((0, n - len(active)), (0, 0)), constant_values=len(centres))
+        behind = origin - axis[active].mean(0) * (dist.max() + 1.0)
+        all_c = np.concatenate([centres, behind[None]]).astype(rays.dtype)
+        all_r = np.concatenate([radii, [0.0]]).astype(rays.dtype)
+        rays_n = tiles[np.pad(active, (0, n - len(active)), mode="edge")]
+        c, d, local, sf = (np.asarray(a)[:len(active)] for a in cast_tube_tiles(
+            jnp.asarray(origin, rays.dtype), jnp.asarray(rays_n), jnp.asarray(all_c[pick]),
+            jnp.asarray(all_r[pick]), focal))
+        cov[active], depth[active], surf[active] = c, d, sf
+        idx[active] = np.take_along_axis(pick[:len(active)], local, 1)
+
+    def untile(a):  # (tiles, tile², ...) → (h·w, ...)
+        a = a.reshape(th, tw, tile, tile, *a.shape[2:]).swapaxes(1, 2)
+        return a.reshape(th * tile, tw * tile, *a.shape[4:])[:h, :w].reshape(h * w, *a.shape[4:])
+
+    return untile(cov), untile(depth), untile(idx), untile(surf)
 
 
 def _bucket(n: int, step: int = 32) -> int:

@@ -86,3 +86,34 @@ def test_thin_arm_renders_as_a_smooth_tube():
     scene = make_scene("swing", "easy", **kw)
     dense = make_scene("swing", "easy", n_spheres=1500, **kw)
     assert (scene.masks != dense.masks).sum() < 0.02 * dense.masks.sum()
+
+
+@pytest.mark.parametrize("distortion", [False, True])
+def test_tiled_cast_gives_every_ray_against_every_sphere(distortion):
+    """make_scene casts each 16×16 tile of rays against only the spheres that can reach it
+    (scene._cast_arm): coverage and depth equal cast_tube's over every ray and sphere; the
+    shading sphere and surface point too wherever a sphere covers the pixel. A close camera
+    (spheres up to 80 px wide) and lens distortion (rays bent away from the pinhole's)."""
+    from octojax.synth.movements import make_movement
+    from octojax.synth.render import cast_tube, pixel_rays
+    from octojax.synth.scene import _cast_arm
+
+    m = make_movement("curl", n_points=60, duration=1.0, fps=2, seed=0)
+    centres, radii = m.backbone[1], m.radius
+    lo, hi = centres.min(0), centres.max(0)
+    cam = make_rig((lo + hi) / 2, 0.35 * np.linalg.norm(hi - lo), 2, 80.0, (200, 120),
+                   distortion, 1)[0]
+    gx, gy = np.meshgrid(np.arange(200), np.arange(120))
+    pix = jnp.asarray(np.stack([gx.ravel(), gy.ravel()], 1), jnp.float64)
+    rays = np.asarray(pixel_rays(cam, pix)).reshape(120, 200, 3)
+    focal = float(np.mean(np.asarray(cam.focal)))
+    origin = np.asarray(cam.center)
+    every = [np.asarray(a) for a in cast_tube(jnp.asarray(origin), jnp.asarray(
+        rays.reshape(-1, 3)), jnp.asarray(centres), jnp.asarray(radii), focal)]
+    tiled = _cast_arm(origin, rays, centres, radii, focal)
+    on = every[0] > 0
+    assert 0.05 < on.mean() < 0.8  # the arm fills part of the image, not all of it
+    np.testing.assert_array_equal(tiled[0], every[0])
+    np.testing.assert_array_equal(tiled[1], every[1])
+    np.testing.assert_array_equal(tiled[2][on], every[2][on])
+    np.testing.assert_array_equal(tiled[3][on], every[3][on])
