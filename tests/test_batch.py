@@ -1,10 +1,10 @@
 """`octojax batch`: runs over a dataset, on a local Dask cluster and locally, resumable, with a
 summary CSV; and the mistakes a user makes in a dataset.
 
-The recordings are the demo's scene (reach, medium, 2 views × 4 frames, 640×480, seed 0, as
-tests/test_pipeline.py's `demo` fixture renders it), so the suite compiles the pipeline's
-kernels for these shapes once; the good recordings are copies of one rendered scene for the
-same reason (another seed pads to other sizes and compiles again).
+The recordings are a small scene (reach, medium, 2 views × 4 frames, 320×240, seed 0): the
+batch tracks them six times, and at the demo's 640×480 running the kernels took longer than
+compiling them. The good recordings are copies of one rendered scene, so the pipeline compiles
+once for them (another seed pads to other sizes and compiles again).
 """
 
 import csv
@@ -34,7 +34,7 @@ def dataset(tmp_path_factory):
     from octojax.synth import make_scene
 
     root = tmp_path_factory.mktemp("dataset")
-    scene = make_scene("reach", "medium", views=2, frames=4, seed=0)
+    scene = make_scene("reach", "medium", views=2, frames=4, size=(320, 240), seed=0)
     first = root / "rec0"
     files = write_scene(scene, first)
     masks = [write_npz(first / f"masks_{n}.npz", masks=scene.masks[v]).name
@@ -59,9 +59,14 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def first_run(dataset, cluster, tmp_path_factory):
-    """The dataset run on the cluster through its tcp:// address, as `--scheduler` does."""
+    """The dataset run on the cluster through its tcp:// address, as `--scheduler` does: in
+    float32, the CLI's precision (its kernels are then the ones the CLI tests here compile;
+    the conftest restores x64 after the first test)."""
+    import jax
+
     out = tmp_path_factory.mktemp("batch") / "out"
     calls, finished = [], []
+    jax.config.update("jax_enable_x64", False)
     records = run_batch(dataset, out, scheduler=cluster.scheduler_address, pictures=False,
                         progress=lambda *a: calls.append(a), on_record=finished.append)
     return out, records, calls, finished
