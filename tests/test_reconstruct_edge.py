@@ -16,8 +16,9 @@ def test_matches_across_a_gap_of_the_other_curve_stay_on_it():
     the zeroed placeholder of the invalid one (hundreds of pixels off)."""
     _, rig, x = _setup("reach", frames=2)
     F = fundamental_from_projections(rig.P[0], rig.P[1])
+    match_jit = jax.jit(match_curves)  # as reconstruct runs it (one compilation, not op by op)
     for gap in (np.arange(100) == 50, np.arange(100) >= 60):
-        match = match_curves(F, x[0, 0], x[1, 0], None, ~gap)
+        match = match_jit(F, x[0, 0], x[1, 0], None, ~gap)
         ok = np.asarray(match.valid)
         d = np.linalg.norm(np.asarray(match.points) - x[1, 0], axis=-1)
         assert ok[:55].all() and d[ok].max() < 1.0, (d[ok].max(), np.argmax(np.where(ok, d, 0)))

@@ -39,8 +39,11 @@ def test_disk_formula():
 
 
 def test_nan_free_values_and_gradients():
-    cases = [np.zeros((20, 24), np.float32), np.pad(np.ones((1, 1), np.float32), 5),
+    # an empty image, a single pixel, a thin strip: one shape (one compilation of each)
+    cases = [np.zeros((14, 38), np.float32),
+             np.pad(np.ones((1, 1), np.float32), ((6, 7), (18, 19))),
              np.pad(np.ones((6, 30), np.float32), 4)]
+    assert {c.shape for c in cases} == {(14, 38)}
     for m in cases:
         U = solve_poisson(jnp.asarray(m)).U
         k, kt = skeletal_measure(U)
