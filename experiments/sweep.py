@@ -566,7 +566,7 @@ def write_csv(result: Sweep, path: Path) -> Path:
     seconds, error."""
     path.parent.mkdir(parents=True, exist_ok=True)
     columns = [*result.names, *METRICS, "seconds", "error"]
-    with path.open("w", newline="") as f:
+    with path.open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(columns)
         for row in result.rows:
@@ -802,11 +802,11 @@ def write_synthetic(out: Path, preset: str = "reach", difficulty: str = "medium"
     masks = [write_npz(out / f"masks_{name}.npz", masks=scene.masks[v]).name
              for v, name in enumerate(scene.rig.names)]
     cfg = files["config"]
-    doc = tomlkit.parse(cfg.read_text())
+    doc = tomlkit.parse(cfg.read_text(encoding="utf-8"))
     seg = tomlkit.table()
     seg.add("masks", masks)
     doc.add("segmentation", seg)
-    cfg.write_text(tomlkit.dumps(doc))
+    cfg.write_text(tomlkit.dumps(doc), encoding="utf-8")
     return cfg
 
 

@@ -230,14 +230,14 @@ def find_recordings(dataset: str | Path) -> list[BatchItem]:
 
 def _write_text_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
+    tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
 
 
 def _completed(item: BatchItem, out: Path) -> BatchRecord | None:
     """The record of a completed result in ``out/<name>/`` (status "skipped"), else None."""
     try:
-        done = json.loads((out / item.name / DONE).read_text())
+        done = json.loads((out / item.name / DONE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
     if not isinstance(done, dict) or done.get("status") != "ok":
@@ -277,7 +277,7 @@ def _accuracy(item: BatchItem, folder: Path) -> dict[str, float]:
         report = evaluate(read_result(folder), truth)
     except ValueError as e:
         raise InputError(f"{truth_path}: {e}") from None
-    (folder / "evaluation.json").write_text(json_text(report) + "\n")
+    (folder / "evaluation.json").write_text(json_text(report) + "\n", encoding="utf-8")
     return {c: float(report[part][key]) for c, part, key in _ACCURACY}
 
 
@@ -330,7 +330,7 @@ def _track_one(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
         message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"
         trace = tb.format_exc()
         try:
-            (folder / "error.txt").write_text(f"{item.config}\n{trace}")
+            (folder / "error.txt").write_text(f"{item.config}\n{trace}", encoding="utf-8")
         except OSError:
             pass
         return BatchRecord(item.name, item.config, "failed", error=message,
@@ -346,7 +346,7 @@ def _lost(item: BatchItem, e: BaseException, where: str) -> BatchRecord:
 
 def _write_summary(path: Path, records: list[BatchRecord]) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="") as fh:
+    with tmp.open("w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, fieldnames=SUMMARY_COLUMNS)
         w.writeheader()
         for r in records:

@@ -387,7 +387,7 @@ def cmd_refine(args) -> int:
                   "rms_px": np.asarray(fit.calibration_rms).tolist()},
               "residuals_before_px": fit.before, "residuals_after_px": fit.after,
               "steps": int(fit.num_steps), "solver": str(fit.result), "cameras": changes}
-    (args.out / "refine.json").write_text(json_text(report) + "\n")
+    (args.out / "refine.json").write_text(json_text(report) + "\n", encoding="utf-8")
     print(f"backbone residuals: curve {fit.before['curve_px']:.2f} → {fit.after['curve_px']:.2f}"
           f" px, base/tip {fit.before['ends_px']:.2f} → {fit.after['ends_px']:.2f} px over "
           f"{fit.before['frames']} → {fit.after['frames']} frames ({int(fit.num_steps)} steps)")
@@ -469,7 +469,7 @@ def cmd_evaluate(args) -> int:
     run = read_run(args.result)
     _print_evaluation(report, run.get("cameras", []), run.get("units"))
     path = args.result / "evaluation.json"
-    path.write_text(json_text(report) + "\n")
+    path.write_text(json_text(report) + "\n", encoding="utf-8")
     print(f"\nwrote {path}")
     return 0
 

@@ -72,13 +72,13 @@ def run_demo(out_dir: str | Path, preset: str = "reach", difficulty: str = "medi
     for v, name in enumerate(scene.rig.names):
         masks.append(write_npz(scene_dir / f"masks_{name}.npz", masks=scene.masks[v]).name)
     cfg_path = files["config"]
-    doc = tomlkit.parse(cfg_path.read_text())
+    doc = tomlkit.parse(cfg_path.read_text(encoding="utf-8"))
     seg = tomlkit.table()
     seg.add(tomlkit.comment("the renderer's silhouettes, standing in for SWA (without masks, SWA"
                             " runs from the clicks)"))
     seg.add("masks", masks)
     doc.add("segmentation", seg)
-    cfg_path.write_text(tomlkit.dumps(doc))
+    cfg_path.write_text(tomlkit.dumps(doc), encoding="utf-8")
 
     config = load_config(cfg_path)
     result = run(config, progress)
@@ -86,7 +86,8 @@ def run_demo(out_dir: str | Path, preset: str = "reach", difficulty: str = "medi
     written = write_result(result, result_dir, config.to_dict())
     truth = dict(np.load(scene_dir / "truth.npz"))
     report = evaluate(read_result(result_dir), truth)
-    (result_dir / "evaluation.json").write_text(json_text(report) + "\n")
+    (result_dir / "evaluation.json").write_text(json_text(report) + "\n",
+                                                  encoding="utf-8")
     if write_pictures:
         written |= write_report(result_dir, truth=scene_dir / "truth.npz", progress=progress)
     report["files"] = [str(p) for p in written.values()] + [str(result_dir / "evaluation.json")]

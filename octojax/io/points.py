@@ -57,5 +57,5 @@ def write_points_csv(path: str | Path, points: np.ndarray, header: list[str]) ->
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savetxt(path, np.asarray(points), delimiter=",", header=",".join(header), comments="",
-               fmt="%.10g")
+               fmt="%.10g", encoding="utf-8")
     return path

@@ -169,7 +169,7 @@ def write_segment_tables(segmentations, names, out_dir: str | Path,
         box[:, [1, 4]] /= sy
         box[:, [2, 5]] += start
         path = out / f"segments_{name}.csv"
-        with path.open("w", newline="") as fh:
+        with path.open("w", newline="", encoding="utf-8") as fh:
             wr = csv.writer(fh)
             wr.writerow(SEGMENT_COLUMNS)
             for k in range(len(table.volume)):
@@ -319,7 +319,7 @@ def write_report(result_dir: str | Path, *, truth: str | Path | None = None,
         except ValueError as e:
             raise InputError(f"{truth}: {e}") from None
     elif (out / "evaluation.json").is_file():
-        accuracy = json.loads((out / "evaluation.json").read_text())
+        accuracy = json.loads((out / "evaluation.json").read_text(encoding="utf-8"))
     else:
         accuracy = None
     reasons = _reasons(run, T)

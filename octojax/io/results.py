@@ -115,7 +115,7 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
                                  frame=result.frame),
     }
     path = out / "backbone3d.csv"
-    with path.open("w", newline="") as fh:
+    with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["frame", "time", "s", "x", "y", "z", "valid", "error"])
         for t in range(result.points3d.shape[0]):
@@ -140,7 +140,7 @@ def write_result(result, out_dir: str | Path, config: dict | None = None) -> dic
         "n_frames": int(len(result.frame)),
     }
     path = out / "run.json"
-    path.write_text(json_text(run) + "\n")
+    path.write_text(json_text(run) + "\n", encoding="utf-8")
     files["run"] = path
     return files
 
@@ -176,7 +176,7 @@ def read_run(out_dir: str | Path) -> dict:
     if not path.is_file():
         return {}
     try:
-        run = json.loads(path.read_text())
+        run = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as e:  # ValueError: bad JSON or UTF-8
         raise InputError(f"{path}: not a readable run.json ({e}); run octojax track again or "
                          "delete it.") from None

@@ -101,7 +101,7 @@ def write_scene(scene, outdir, *, video_format: str = "avi", preview: bool = Fal
                                backbone2d=scene.backbone2d, masks=scene.masks, radius=m.radius,
                                time=m.time, length=m.length)
     cfg = out / "config.toml"
-    cfg.write_text(tomlkit.dumps(scene_config(scene, videos)))
+    cfg.write_text(tomlkit.dumps(scene_config(scene, videos)), encoding="utf-8")
     files["config"] = cfg
     obj = out / "calibration_object"
     co = scene.calibration_object
@@ -112,7 +112,8 @@ def write_scene(scene, outdir, *, video_format: str = "avi", preview: bool = Fal
         cv2.imwrite(str(obj / f"{names[v]}.png"),
                     (np.clip(co.images[v], 0, 1) * 255 + 0.5).astype(np.uint8))
     meta = out / "scene.json"
-    meta.write_text(json.dumps(scene.params, indent=2, sort_keys=True) + "\n")
+    meta.write_text(json.dumps(scene.params, indent=2, sort_keys=True) + "\n",
+                    encoding="utf-8")
     files["scene"] = meta
     if preview:
         sheet = contact_sheet(scene.videos, scene.backbone2d, labels=names)

@@ -159,3 +159,42 @@ def test_overlay_of_wild_2d_points_does_not_crash(tmp_path):
         base, tip = f[H // 2 - 1:H // 2 + 2, 8:14], f[H // 2 - 1:H // 2 + 2, W - 14:W - 8]
         assert base[..., 0].mean() > base[..., 2].mean() + 40
         assert tip[..., 2].mean() > tip[..., 0].mean() + 40
+
+
+_ASCII_LOCALE_SCRIPT = r"""
+import locale, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[2])
+from test_io_noticed import _result
+from octojax.batch import BatchRecord, _write_summary
+from octojax.io.report import write_report
+from octojax.io.results import read_run
+
+print(locale.getpreferredencoding(False))
+out = _result(Path(sys.argv[1]) / "result", ["kamera_\u00fc", "cam_\u00df"], 3)
+assert read_run(out)["cameras"] == ["kamera_\u00fc", "cam_\u00df"]
+write_report(out, overlays=False, turn_frames=4, sheet_frames=1)
+_write_summary(Path(sys.argv[1]) / "summary.csv",
+               [BatchRecord("rec", Path("rec/config.toml"), "failed", error="kamera_\u00fc: x")])
+"""
+
+
+def test_text_files_are_utf8_whatever_the_locale(tmp_path):
+    """Defect: run.json, the CSV tables and the batch summary were written in the locale's
+    encoding: under an ASCII locale (LC_ALL=C without Python's UTF-8 mode, as on some cluster
+    nodes) a camera named "kamera_ü" raised UnicodeEncodeError, and on Windows (cp1252) the
+    files were not the UTF-8 that the readers expect. Every text file is UTF-8 now."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("LC_", "LANG"))}
+    env.update(LC_ALL="C", PYTHONUTF8="0", PYTHONIOENCODING="utf-8")
+    run = subprocess.run([sys.executable, "-c", _ASCII_LOCALE_SCRIPT, str(tmp_path),
+                          str(Path(__file__).parent)], env=env, capture_output=True, text=True,
+                         encoding="utf-8", timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.split()[0].lower() in ("ansi_x3.4-1968", "ascii", "us-ascii"), run.stdout
+    assert "kamera_ü: x" in (tmp_path / "summary.csv").read_text(encoding="utf-8")
+    assert "kamera_ü" in (tmp_path / "result" / "report.html").read_text(encoding="utf-8")

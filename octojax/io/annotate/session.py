@@ -190,7 +190,7 @@ class AnnotationSession:
     def _saved_annotations(self):
         from octojax.io.config import read_annotations
 
-        doc = tomllib.loads(self.path.read_text())
+        doc = tomllib.loads(self.path.read_text(encoding="utf-8"))
         self._basis = _basis(doc)
         if "annotation" not in doc:
             return None
@@ -558,7 +558,7 @@ class AnnotationSession:
                 raise InputError(f"not saved: {view.error}")
             self._check_complete(view)
         try:  # as it is on disk now: edits made there meanwhile are kept
-            text = self.path.read_text()
+            text = self.path.read_text(encoding="utf-8")
             if _basis(tomllib.loads(text)) != self._basis:
                 raise InputError(f"not saved: {self.path}'s [recording] or [segmentation] "
                                  "changed on disk since `octojax annotate` read it, and the "
@@ -589,7 +589,7 @@ class AnnotationSession:
         target = self.path.resolve()  # a symlinked config: its file is replaced, the link kept
         tmp = target.with_name(f".{target.name}.annotate.tmp")
         try:  # a temporary file replaces the config only once it is whole and loads
-            tmp.write_text(text)
+            tmp.write_text(text, encoding="utf-8")
             load_config(tmp)
             shutil.copymode(target, tmp)
             os.replace(tmp, target)
