@@ -53,7 +53,6 @@ import contextlib
 import csv
 import hashlib
 import json
-import os
 import shutil
 import threading
 import time
@@ -64,7 +63,7 @@ from pathlib import Path
 
 from octojax.errors import InputError
 from octojax.io.arrays import json_text
-from octojax.io.results import check_output_folder
+from octojax.io.results import check_output_folder, write_replacing
 from octojax.pipeline import track_config
 
 #: the marker of a completed result in ``OUT/<name>/``, written last
@@ -228,12 +227,6 @@ def find_recordings(dataset: str | Path) -> list[BatchItem]:
     return items
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _completed(item: BatchItem, out: Path) -> BatchRecord | None:
     """The record of a completed result in ``out/<name>/`` (status "skipped"), else None."""
     try:
@@ -324,7 +317,8 @@ def _track_one(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
         done = asdict(record) | {"config": str(item.config),
                                  "config_sha256": _digest(item.config),
                                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        _write_text_atomic(folder / DONE, json_text(done) + "\n")
+        write_replacing(folder / DONE, lambda f: f.write_text(json_text(done) + "\n",
+                                                              encoding="utf-8"))
         return record
     except Exception as e:  # a batch goes on whatever one recording does
         message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"
@@ -345,13 +339,15 @@ def _lost(item: BatchItem, e: BaseException, where: str) -> BatchRecord:
 
 
 def _write_summary(path: Path, records: list[BatchRecord]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, fieldnames=SUMMARY_COLUMNS)
-        w.writeheader()
-        for r in records:
-            w.writerow(r.row())
-    os.replace(tmp, path)
+    def write(tmp):  # a temporary file of its own: another batch writing into this folder at
+        # the same time cannot move (or overwrite) this one's half-written summary
+        with tmp.open("w", newline="", encoding="utf-8") as fh:
+            w = csv.DictWriter(fh, fieldnames=SUMMARY_COLUMNS)
+            w.writeheader()
+            for r in records:
+                w.writerow(r.row())
+
+    write_replacing(path, write)
 
 
 def _import_distributed():

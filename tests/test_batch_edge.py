@@ -172,3 +172,20 @@ def test_a_summary_that_cannot_be_replaced_does_not_stop_the_batch(tmp_path, mon
     with pytest.raises(InputError, match="summary.csv: cannot be written"):  # before any work
         run_batch(data, tmp_path / "out2")
     assert not (tmp_path / "out2" / "a").exists()
+
+
+def test_a_summary_written_beside_another_batchs_leaves_it_alone(tmp_path):
+    """Defect: every batch wrote its summary through one temporary name, ``.summary.csv.tmp``,
+    so two batches into one folder overwrote and moved each other's half-written file (or
+    failed to find it). Each write now has a temporary file of its own."""
+    from pathlib import Path
+
+    from octojax.batch import BatchRecord, _write_summary
+
+    other = tmp_path / ".summary.csv.tmp"
+    other.write_text("another batch, half-way\n", encoding="utf-8")
+    _write_summary(tmp_path / "summary.csv", [BatchRecord("rec", Path("rec/config.toml"), "ok")])
+    assert other.read_text(encoding="utf-8") == "another batch, half-way\n"
+    with (tmp_path / "summary.csv").open(newline="", encoding="utf-8") as fh:
+        assert [r["name"] for r in csv.DictReader(fh)] == ["rec"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".summary.csv.tmp", "summary.csv"]

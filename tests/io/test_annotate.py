@@ -126,7 +126,7 @@ def test_bad_edits_are_refused_and_nothing_is_written(session):
         session.save()
     with pytest.raises(InputError, match="draw at least 3"):
         session.preview(0)
-    assert cfg.read_bytes() == before and not list(cfg.parent.glob(".*.tmp"))
+    assert cfg.read_bytes() == before and not list(cfg.parent.glob(".*tmp*"))
     session.propose(0)
     assert session.state(0)["distal_polygon"] == state["distal_polygon"]
 

@@ -112,7 +112,7 @@ def test_save_refuses_a_config_broken_or_removed_on_disk(session, config):
     with pytest.raises(InputError, match="not saved: .*config.toml"):
         session.save()
     assert not config.exists()
-    assert not list(config.parent.glob(".*.tmp"))
+    assert not list(config.parent.glob(".*tmp*"))
 
 
 def test_save_refuses_when_the_recording_changed_on_disk(session, config):
@@ -151,7 +151,7 @@ def test_a_write_failing_halfway_leaves_the_config_and_no_temporary_file(session
         session.save()
     monkeypatch.undo()
     assert config.read_bytes() == before
-    assert not list(config.parent.glob(".*.tmp"))
+    assert not list(config.parent.glob(".*tmp*"))
 
 
 def test_two_tabs_at_once(server, session, config):
@@ -230,7 +230,7 @@ def test_save_through_a_symlink_updates_its_target_and_keeps_the_link(folder, tm
     assert session.save() == link
     assert link.is_symlink() and link.readlink().name == "real.toml"
     assert load_config(real).annotations[0].clicks.tolist() == clicks
-    assert not list(tmp_path.glob(".*.tmp"))
+    assert not list(tmp_path.glob(".*tmp*"))
 
 
 def test_toggle_rounds_a_fractional_frame_as_clicks_are_rounded(folder, tmp_path):

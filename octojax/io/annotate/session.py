@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import shutil
 import threading
 import tomllib
@@ -29,6 +28,7 @@ import tomlkit
 
 from octojax.errors import InputError
 from octojax.io.config import check_clicks, point_rows
+from octojax.io.results import write_replacing
 
 
 @dataclass
@@ -586,20 +586,20 @@ class AnnotationSession:
             table["proximal_polygon"] = point_rows(s.proximal)
             table["distal_polygon"] = point_rows(s.distal)
         text = tomlkit.dumps(doc)
-        target = self.path.resolve()  # a symlinked config: its file is replaced, the link kept
-        tmp = target.with_name(f".{target.name}.annotate.tmp")
-        try:  # a temporary file replaces the config only once it is whole and loads
+
+        def write(tmp):  # the temporary file replaces the config once it is whole and loads
             tmp.write_text(text, encoding="utf-8")
-            load_config(tmp)
-            shutil.copymode(target, tmp)
-            os.replace(tmp, target)
-        except InputError as err:
-            raise InputError(f"not saved: {self.path} with these annotations would not load "
-                             f"({str(err).replace(str(tmp), str(self.path))}).") from None
+            try:
+                load_config(tmp)
+            except InputError as err:
+                raise InputError(f"not saved: {self.path} with these annotations would not load"
+                                 f" ({str(err).replace(str(tmp), str(self.path))}).") from None
+            shutil.copymode(self.path.resolve(), tmp)
+
+        try:  # a symlinked config: its file is replaced, the link kept
+            write_replacing(self.path, write)
         except OSError as err:
             raise InputError(f"not saved: {self.path} could not be written ({err}).") from None
-        finally:
-            tmp.unlink(missing_ok=True)
         return self.path
 
 
