@@ -19,7 +19,8 @@ Where the tasks run:
 * locally, ``workers`` = N > 1: N processes (``concurrent.futures.ProcessPoolExecutor``,
   started with "spawn": JAX is not fork-safe), for many short recordings on a machine with many
   cores. Plain processes, not a Dask ``LocalCluster``, so that a local run needs no dependency
-  beyond octojax's own.
+  beyond octojax's own. Each starts by importing the calling script: call ``run_batch`` under
+  ``if __name__ == "__main__":`` there (without, the workers refuse, naming it).
 * on a Dask cluster (``scheduler``: an address such as ``"tcp://host:8786"``, a
   ``distributed.Client`` or a cluster object such as :func:`slurm_cluster`'s): one Dask task per
   recording. Workers need octojax installed and OUT on a file system they share with this
@@ -331,10 +332,18 @@ def _track_one(item: BatchItem, out: Path, report: bool = True) -> BatchRecord:
                            wall_s=time.perf_counter() - t0, traceback=trace)
 
 
-def _lost(item: BatchItem, e: BaseException, where: str) -> BatchRecord:
+_BROKEN_POOL = (
+    "a worker process died (killed, out of memory, or a script calling run_batch without "
+    "an `if __name__ == \"__main__\":` guard: see the workers' errors above), and every "
+    "recording not finished by then fails with it; run the batch again, the completed ones "
+    "are skipped")
+
+
+def _lost(item: BatchItem, e: BaseException, where: str, hint: str = "") -> BatchRecord:
     """The record of a task whose worker died or could not run it."""
     return BatchRecord(item.name, item.config, "failed",
-                       error=f"{where} running it failed ({type(e).__name__}: {e})",
+                       error=f"{where} running it failed ({type(e).__name__}: {e})"
+                       + (f": {hint}" if hint else ""),
                        traceback="".join(tb.format_exception(e)))
 
 
@@ -360,6 +369,20 @@ def _import_distributed():
     return distributed
 
 
+_NO_MAIN_GUARD = (
+    "run_batch(workers > 1) ran again inside one of its worker processes: they start by "
+    "importing the script that calls it, which then calls it again. Put the call under "
+    "`if __name__ == \"__main__\":` in that script.")
+
+
+def _in_spawned_start() -> bool:
+    """Whether this is a spawned process still importing its parent's main script (the test
+    multiprocessing makes before refusing to start processes then)."""
+    import multiprocessing
+
+    return bool(getattr(multiprocessing.current_process(), "_inheriting", False))
+
+
 def _run_local(pending, out: Path, workers: int, report, pictures: bool) -> None:
     if workers == 1:
         for i, item in pending:
@@ -367,6 +390,7 @@ def _run_local(pending, out: Path, workers: int, report, pictures: bool) -> None
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(_run_task, item, out, pictures): (i, item)
@@ -376,7 +400,9 @@ def _run_local(pending, out: Path, workers: int, report, pictures: bool) -> None
                 i, item = futures[fut]
                 try:
                     record = fut.result()
-                except Exception as e:  # the worker process died (memory?) or could not start
+                except BrokenProcessPool as e:  # every task not finished fails with it
+                    record = _lost(item, e, "the worker process", _BROKEN_POOL)
+                except Exception as e:  # the task could not be sent or its result returned
                     record = _lost(item, e, "the worker process")
                 report(i, record)
         except BaseException:
@@ -468,6 +494,8 @@ def run_batch(
         workers = 1 if workers is None else workers
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise InputError(f"workers must be a whole number ≥ 1; got {workers!r}.")
+        if workers > 1 and _in_spawned_start():
+            raise InputError(_NO_MAIN_GUARD)
     else:
         if workers is not None:
             raise InputError("workers is for local runs; a Dask cluster has its own workers "

@@ -189,3 +189,28 @@ def test_a_summary_written_beside_another_batchs_leaves_it_alone(tmp_path):
     with (tmp_path / "summary.csv").open(newline="", encoding="utf-8") as fh:
         assert [r["name"] for r in csv.DictReader(fh)] == ["rec"]
     assert sorted(p.name for p in tmp_path.iterdir()) == [".summary.csv.tmp", "summary.csv"]
+
+
+def test_workers_from_a_script_without_a_main_guard_say_so(tmp_path):
+    """Defect: `run_batch(workers=2)` from a script without ``if __name__ == "__main__":``
+    ran the batch again inside each spawned worker (they import the script first), which
+    died in multiprocessing's bootstrap; every recording failed with a bare
+    BrokenProcessPool. The worker now stops with an InputError that names the guard, and each
+    recording's error says what breaks a pool and that a rerun skips the completed ones."""
+    import subprocess
+    import sys
+
+    data = _dataset(tmp_path / "data", ["a", "b"])
+    script = tmp_path / "batch_script.py"
+    script.write_text("from octojax.batch import run_batch\n"
+                      f"records = run_batch({str(data)!r}, {str(tmp_path / 'out')!r}, "
+                      "workers=2)\n"
+                      "print('STATUS', [r.status for r in records])\n"
+                      "print('ERROR', records[0].error)\n", encoding="utf-8")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "STATUS ['failed', 'failed']" in run.stdout, run.stdout
+    assert "BrokenProcessPool" in run.stdout and 'if __name__ == "__main__":' in run.stdout
+    assert "run the batch again" in run.stdout
+    assert "ran again inside one of its worker processes" in run.stderr, run.stderr[-3000:]
