@@ -410,33 +410,50 @@ def _check_size(size) -> None:
                          f" {MIN_SIZE[0]}x{MIN_SIZE[1]} and no taller than wide; got {shown}.")
 
 
+def _spheres_near_tiles(tiles, origin, centres, radii, focal):
+    """Which spheres (S,) can cover a ray of each tile (N, Q, 3): (N, S) bool.
+
+    The cast's squared distance from a ray q to a centre at distance L is d² = L² − (q·oc)²
+    = L² (sin²θ − η cos²θ) with η = |q|² − 1 (rays are unit only to rounding), and a sphere of
+    radius r covers some of the ray only if d < r + ½ (q·oc) / focal. θ is at least the
+    angle from the tile's mean ray to the centre less the tile's angular radius, so a sphere
+    is left out when L² (sin²θ − η) exceeds (r + ¾ (1 + η) L / focal)² — a quarter pixel to
+    spare — by more than the cast's own rounding of d², 16 ε L² in the rays' precision.
+    """
+    t64 = tiles.astype(np.float64)
+    eta = np.abs(np.sum(t64 * t64, -1) - 1.0).max(1)  # (N,)
+    unit = t64 / np.linalg.norm(t64, axis=-1, keepdims=True)
+    axis = unit.mean(1)
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    spread = np.arccos(np.clip(np.einsum("nqk,nk->nq", unit, axis).min(1), -1.0, 1.0))
+    oc = np.asarray(centres, np.float64) - np.asarray(origin, np.float64)[None]
+    L = np.maximum(np.linalg.norm(oc, axis=1), 1e-300)
+    angle = np.arccos(np.clip(axis @ (oc / L[:, None]).T, -1.0, 1.0))  # (N, S)
+    sin_lo = np.sin(np.clip(angle - spread[:, None], 0.0, np.pi / 2))
+    eps = float(np.finfo(tiles.dtype).eps)
+    seen = L[None] ** 2 * (sin_lo ** 2 - eta[:, None] - 16 * eps)
+    reach = (np.asarray(radii, np.float64)[None] + 0.75 * (1 + eta[:, None]) * L[None] / focal)
+    return seen <= reach ** 2
+
+
 def _cast_arm(origin, rays, centres, radii, focal, tile: int = 16):
     """:func:`~octojax.synth.render.cast_tube` of the rays (h, w, 3) of a window, tile by tile
-    (``tile`` × ``tile`` pixels) against only the spheres that can cover a pixel of the tile:
-    the values of casting every ray against every sphere, for a fraction of the work (an arm
-    crosses a sixth of the tiles of its box, and each of those sees a sixth of its spheres).
-
-    A sphere of radius r at distance L covers nothing of a ray more than asin(r / L + 0.5 /
-    focal) from its centre's direction (coverage is ``clip(0.5 + e)`` with e the pixel distance
-    to its outline), so it is left out of a tile whose rays all lie farther: the angle from the
-    tile's mean ray to the centre, less the tile's angular radius, exceeds that (plus a quarter
-    pixel for rounding). Returns coverage, depth (h·w,) (0 and inf where no sphere reaches),
-    the shading sphere's index (h·w,) and the surface point (h·w, 3), both only meaningful
-    where the coverage is > 0.
+    (``tile`` × ``tile`` pixels) against only the spheres that can cover a pixel of the tile
+    (:func:`_spheres_near_tiles`): the values of casting every ray against every sphere, up to
+    floating-point rounding (XLA's arithmetic differs in the last bits between shapes), for a
+    fraction of the work (an arm crosses a sixth of the tiles of its box, and each of those
+    sees a sixth of its spheres). Returns coverage, depth (h·w,) (0 and inf where no sphere
+    reaches), the shading sphere's index (h·w,) and the surface point (h·w, 3), both only
+    meaningful where the coverage is > 0.
     """
     h, w = rays.shape[:2]
     th, tw = -(-h // tile), -(-w // tile)
     padded = np.pad(rays, ((0, th * tile - h), (0, tw * tile - w), (0, 0)), mode="edge")
     tiles = padded.reshape(th, tile, tw, tile, 3).swapaxes(1, 2).reshape(th * tw, tile * tile, 3)
-    t64 = tiles.astype(np.float64)
-    axis = t64.mean(1)
+    near = _spheres_near_tiles(tiles, origin, centres, radii, focal)
+    axis = tiles.astype(np.float64).mean(1)
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    spread = np.arccos(np.clip(np.einsum("nqk,nk->nq", t64, axis).min(1), -1.0, 1.0))
-    oc = np.asarray(centres, np.float64) - origin[None]
-    dist = np.maximum(np.linalg.norm(oc, axis=1), 1e-12)
-    reach = np.arcsin(np.minimum(np.asarray(radii, np.float64) / dist + 0.5 / focal, 1.0))
-    angle = np.arccos(np.clip(axis @ (oc / dist[:, None]).T, -1.0, 1.0))
-    near = angle - spread[:, None] <= reach[None] + 0.25 / focal + 1e-9  # (tiles, spheres)
+    dist = np.linalg.norm(np.asarray(centres, np.float64) - origin[None], axis=1)
     active = np.flatnonzero(near.any(1))
     cov = np.zeros((len(tiles), tile * tile), rays.dtype)
     depth = np.full((len(tiles), tile * tile), np.inf, rays.dtype)

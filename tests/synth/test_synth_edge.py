@@ -88,32 +88,74 @@ def test_thin_arm_renders_as_a_smooth_tube():
     assert (scene.masks != dense.masks).sum() < 0.02 * dense.masks.sum()
 
 
+def _rays(distortion, size=(200, 120), radius_scale=1.0, window=None):
+    """A curl's spheres and the rays (h, w, 3) of one camera's pixels (or of a window
+    (x0, y0, w, h) of them, or "arm": around its middle), as make_scene casts them."""
+    from octojax.synth.movements import make_movement
+    from octojax.synth.render import pixel_rays
+
+    m = make_movement("curl", n_points=60, duration=1.0, fps=2, seed=0)
+    centres, radii = m.backbone[1], m.radius * radius_scale
+    lo, hi = centres.min(0), centres.max(0)
+    cam = make_rig((lo + hi) / 2, 0.35 * np.linalg.norm(hi - lo), 2, 80.0, size,
+                   distortion, 1)[0]
+    if window == "arm":  # 320 × 320 pixels around the arm's middle
+        u, v = np.asarray(cam.project(jnp.asarray(centres[len(centres) // 2])))
+        window = (int(u) - 160, int(v) - 160, 320, 320)
+    x0, y0, w, h = window or (0, 0, *size)
+    gx, gy = np.meshgrid(np.arange(x0, x0 + w), np.arange(y0, y0 + h))
+    pix = jnp.asarray(np.stack([gx.ravel(), gy.ravel()], 1), jnp.float64)
+    rays = np.asarray(pixel_rays(cam, pix)).reshape(h, w, 3)
+    return np.asarray(cam.center), rays, centres, radii, float(np.mean(np.asarray(cam.focal)))
+
+
 @pytest.mark.parametrize("distortion", [False, True])
 def test_tiled_cast_gives_every_ray_against_every_sphere(distortion):
     """make_scene casts each 16×16 tile of rays against only the spheres that can reach it
-    (scene._cast_arm): coverage and depth equal cast_tube's over every ray and sphere; the
-    shading sphere and surface point too wherever a sphere covers the pixel. A close camera
-    (spheres up to 80 px wide) and lens distortion (rays bent away from the pinhole's)."""
-    from octojax.synth.movements import make_movement
-    from octojax.synth.render import cast_tube, pixel_rays
+    (scene._cast_arm): coverage and depth are cast_tube's over every ray and sphere, up to
+    rounding (XLA's arithmetic differs between shapes in the last bits); so are the shading
+    sphere and surface point wherever a sphere covers the pixel. A close camera (spheres up
+    to 80 px wide) and lens distortion (rays bent away from the pinhole's)."""
+    from octojax.synth.render import cast_tube
     from octojax.synth.scene import _cast_arm
 
-    m = make_movement("curl", n_points=60, duration=1.0, fps=2, seed=0)
-    centres, radii = m.backbone[1], m.radius
-    lo, hi = centres.min(0), centres.max(0)
-    cam = make_rig((lo + hi) / 2, 0.35 * np.linalg.norm(hi - lo), 2, 80.0, (200, 120),
-                   distortion, 1)[0]
-    gx, gy = np.meshgrid(np.arange(200), np.arange(120))
-    pix = jnp.asarray(np.stack([gx.ravel(), gy.ravel()], 1), jnp.float64)
-    rays = np.asarray(pixel_rays(cam, pix)).reshape(120, 200, 3)
-    focal = float(np.mean(np.asarray(cam.focal)))
-    origin = np.asarray(cam.center)
+    origin, rays, centres, radii, focal = _rays(distortion)
     every = [np.asarray(a) for a in cast_tube(jnp.asarray(origin), jnp.asarray(
         rays.reshape(-1, 3)), jnp.asarray(centres), jnp.asarray(radii), focal)]
     tiled = _cast_arm(origin, rays, centres, radii, focal)
     on = every[0] > 0
     assert 0.05 < on.mean() < 0.8  # the arm fills part of the image, not all of it
-    np.testing.assert_array_equal(tiled[0], every[0])
-    np.testing.assert_array_equal(tiled[1], every[1])
-    np.testing.assert_array_equal(tiled[2][on], every[2][on])
-    np.testing.assert_array_equal(tiled[3][on], every[3][on])
+    np.testing.assert_allclose(tiled[0], every[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(tiled[1], every[1], rtol=1e-12)
+    same = tiled[2][on] == every[2][on]  # a near-tie may go either way
+    assert same.mean() > 0.999
+    np.testing.assert_allclose(tiled[3][on][same], every[3][on][same], rtol=1e-9)
+
+
+@pytest.mark.parametrize("case", ["close", "distorted", "4K, thin arm"])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_tiles_leave_out_only_spheres_that_cover_none_of_their_rays(case, dtype):
+    """The culling rule (scene._spheres_near_tiles) itself: every tile–sphere pair it leaves
+    out has coverage 0 at every ray of the tile, by cast_tube's formula on the rays as they
+    are (unit only to rounding: float32 rays are off by ~1e-7, which a 4K camera's focal
+    length turns into pixels), evaluated in the rays' precision and in float64."""
+    from octojax.synth.scene import _spheres_near_tiles
+
+    if case == "4K, thin arm":  # base radius 1 mm; a window over the arm's middle
+        origin, rays, centres, radii, focal = _rays(False, (3840, 2160), 1 / 12, "arm")
+    else:
+        origin, rays, centres, radii, focal = _rays(case == "distorted")
+    h, w = rays.shape[:2]
+    tiles = rays[:h // 16 * 16, :w // 16 * 16].reshape(h // 16, 16, w // 16, 16, 3).swapaxes(
+        1, 2).reshape(-1, 256, 3).astype(dtype)
+    near = _spheres_near_tiles(tiles, origin, centres, radii, focal)
+    assert 0 < near.mean() < 0.5, near.mean()  # the arm is in view, and spheres are left out
+    for dt in (dtype, np.float64):
+        q = tiles.astype(dt)
+        oc = (centres - origin[None]).astype(dt)
+        tc = np.einsum("nqk,sk->nqs", q, oc)
+        d2 = np.sum(oc * oc, 1)[None, None] - tc * tc
+        edge = (radii.astype(dt)[None, None] - np.sqrt(np.maximum(d2, 0))) * dt(focal) / \
+            np.maximum(tc, dt(1e-6))
+        cover = np.where(tc > 0, 0.5 + edge, -np.inf)  # > 0: the sphere covers some of it
+        assert cover.max(1)[~near].max() < 0, (dt, cover.max(1)[~near].max())
