@@ -436,6 +436,15 @@ def _spheres_near_tiles(tiles, origin, centres, radii, focal):
     return seen <= reach ** 2
 
 
+def _tiles(rays, tile: int = 16):
+    """The rays (h, w, 3) as tiles (⌈h/tile⌉·⌈w/tile⌉, tile², 3), row by row, the last row and
+    column of tiles padded with the edge's rays."""
+    h, w = rays.shape[:2]
+    th, tw = -(-h // tile), -(-w // tile)
+    padded = np.pad(rays, ((0, th * tile - h), (0, tw * tile - w), (0, 0)), mode="edge")
+    return padded.reshape(th, tile, tw, tile, 3).swapaxes(1, 2).reshape(th * tw, tile * tile, 3)
+
+
 def _cast_arm(origin, rays, centres, radii, focal, tile: int = 16):
     """:func:`~octojax.synth.render.cast_tube` of the rays (h, w, 3) of a window, tile by tile
     (``tile`` × ``tile`` pixels) against only the spheres that can cover a pixel of the tile
@@ -448,12 +457,8 @@ def _cast_arm(origin, rays, centres, radii, focal, tile: int = 16):
     """
     h, w = rays.shape[:2]
     th, tw = -(-h // tile), -(-w // tile)
-    padded = np.pad(rays, ((0, th * tile - h), (0, tw * tile - w), (0, 0)), mode="edge")
-    tiles = padded.reshape(th, tile, tw, tile, 3).swapaxes(1, 2).reshape(th * tw, tile * tile, 3)
+    tiles = _tiles(rays, tile)
     near = _spheres_near_tiles(tiles, origin, centres, radii, focal)
-    axis = tiles.astype(np.float64).mean(1)
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    dist = np.linalg.norm(np.asarray(centres, np.float64) - origin[None], axis=1)
     active = np.flatnonzero(near.any(1))
     cov = np.zeros((len(tiles), tile * tile), rays.dtype)
     depth = np.full((len(tiles), tile * tile), np.inf, rays.dtype)
@@ -469,7 +474,9 @@ def _cast_arm(origin, rays, centres, radii, focal, tile: int = 16):
         order = np.argsort(~near[active], axis=1, kind="stable")[:, :m]
         pick = np.where(np.take_along_axis(near[active], order, 1), order, len(centres))
         pick = np.pad(pick, ((0, n - len(active)), (0, 0)), constant_values=len(centres))
-        behind = origin - axis[active].mean(0) * (dist.max() + 1.0)
+        ahead = tiles[active].astype(np.float64).mean((0, 1))  # within 90° of every ray
+        far = np.linalg.norm(np.asarray(centres, np.float64) - origin, axis=1).max() + 1.0
+        behind = origin - ahead / np.linalg.norm(ahead) * far
         all_c = np.concatenate([centres, behind[None]]).astype(rays.dtype)
         all_r = np.concatenate([radii, [0.0]]).astype(rays.dtype)
         rays_n = tiles[np.pad(active, (0, n - len(active)), mode="edge")]

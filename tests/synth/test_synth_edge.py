@@ -139,15 +139,13 @@ def test_tiles_leave_out_only_spheres_that_cover_none_of_their_rays(case, dtype)
     out has coverage 0 at every ray of the tile, by cast_tube's formula on the rays as they
     are (unit only to rounding: float32 rays are off by ~1e-7, which a 4K camera's focal
     length turns into pixels), evaluated in the rays' precision and in float64."""
-    from octojax.synth.scene import _spheres_near_tiles
+    from octojax.synth.scene import _spheres_near_tiles, _tiles
 
     if case == "4K, thin arm":  # base radius 1 mm; a window over the arm's middle
         origin, rays, centres, radii, focal = _rays(False, (3840, 2160), 1 / 12, "arm")
     else:
         origin, rays, centres, radii, focal = _rays(case == "distorted")
-    h, w = rays.shape[:2]
-    tiles = rays[:h // 16 * 16, :w // 16 * 16].reshape(h // 16, 16, w // 16, 16, 3).swapaxes(
-        1, 2).reshape(-1, 256, 3).astype(dtype)
+    tiles = _tiles(rays).astype(dtype)
     near = _spheres_near_tiles(tiles, origin, centres, radii, focal)
     assert 0 < near.mean() < 0.5, near.mean()  # the arm is in view, and spheres are left out
     for dt in (dtype, np.float64):
